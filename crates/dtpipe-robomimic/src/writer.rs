@@ -1,0 +1,189 @@
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use hdf5::types::{FixedAscii, VarLenUnicode};
+use ndarray::{Array1, Array2};
+
+use crate::DataError;
+
+/// One demo to write, with robomimic's dtypes.
+#[derive(Debug, Clone)]
+pub struct DemoRecord {
+    pub name: String,
+    /// The MuJoCo model XML the demo was recorded in.
+    pub model_file: String,
+    pub actions: Array2<f64>,
+    pub rewards: Array1<f64>,
+    pub dones: Array1<i64>,
+    pub states: Array2<f64>,
+    /// `obs/<key>`, in the order given.
+    pub obs: Vec<(String, Array2<f64>)>,
+    /// `next_obs/<key>`.
+    pub next_obs: Vec<(String, Array2<f64>)>,
+}
+
+/// Writes a robomimic file to `<path>.partial` and renames it to `path` on [`finish`](Self::finish).
+/// Dropped unfinished, it removes the partial file, so nothing half-written is left behind.
+pub struct RobomimicWriter {
+    path: PathBuf,
+    partial: PathBuf,
+    file: Option<hdf5::File>,
+    total: i64,
+    compress: bool,
+}
+
+impl RobomimicWriter {
+    /// Starts a file. Refuses to replace an existing `path` unless `overwrite`.
+    pub fn create(path: impl AsRef<Path>, overwrite: bool) -> Result<Self, DataError> {
+        let path = path.as_ref().to_path_buf();
+        if path.exists() && !overwrite {
+            return Err(DataError::file(
+                &path,
+                "already exists (pass --overwrite to replace it)",
+            ));
+        }
+        let mut partial = path.clone().into_os_string();
+        partial.push(".partial");
+        let partial = PathBuf::from(partial);
+        let file = hdf5::File::create(&partial)
+            .map_err(|e| DataError::file(&partial, format!("cannot create: {e}")))?;
+        file.create_group("data")
+            .map_err(|e| DataError::file(&partial, e.to_string()).key("data"))?;
+        Ok(Self {
+            path,
+            partial,
+            file: Some(file),
+            total: 0,
+            compress: false,
+        })
+    }
+
+    /// Gzip-compresses `obs` and `next_obs`, as robomimic's conversion script can.
+    pub fn compress_obs(mut self, yes: bool) -> Self {
+        self.compress = yes;
+        self
+    }
+
+    fn err(&self, demo: &str, key: &str, e: impl std::fmt::Display) -> DataError {
+        DataError::file(&self.partial, e.to_string())
+            .demo(demo)
+            .key(key)
+    }
+
+    pub fn write_demo(&mut self, demo: &DemoRecord) -> Result<(), DataError> {
+        let file = self.file.as_ref().expect("writer used after finish");
+        let name = demo.name.as_str();
+        let len = demo.actions.nrows();
+        let group = file
+            .group("data")
+            .and_then(|d| d.create_group(name))
+            .map_err(|e| self.err(name, "", e))?;
+        let vlen =
+            |s: &str| VarLenUnicode::from_str(s).map_err(|e| self.err(name, "model_file", e));
+        group
+            .new_attr::<i64>()
+            .create("num_samples")
+            .and_then(|a| a.write_scalar(&(len as i64)))
+            .map_err(|e| self.err(name, "attrs/num_samples", e))?;
+        // A variable-length string: model XMLs are ~40-47 KB, and fixed-length attributes over
+        // 64 KB fail.
+        let model_file = vlen(&demo.model_file)?;
+        group
+            .new_attr::<VarLenUnicode>()
+            .create("model_file")
+            .and_then(|a| a.write_scalar(&model_file))
+            .map_err(|e| self.err(name, "attrs/model_file", e))?;
+        let put2 = |g: &hdf5::Group, key: &str, data: &Array2<f64>, compress: bool| {
+            let builder = g.new_dataset_builder();
+            let builder = if compress {
+                builder.deflate(4)
+            } else {
+                builder
+            };
+            builder
+                .with_data(data)
+                .create(key)
+                .map(|_| ())
+                .map_err(|e| self.err(name, key, e))
+        };
+        put2(&group, "actions", &demo.actions, false)?;
+        put2(&group, "states", &demo.states, false)?;
+        group
+            .new_dataset_builder()
+            .with_data(&demo.rewards)
+            .create("rewards")
+            .map_err(|e| self.err(name, "rewards", e))?;
+        group
+            .new_dataset_builder()
+            .with_data(&demo.dones)
+            .create("dones")
+            .map_err(|e| self.err(name, "dones", e))?;
+        for (sub, items) in [("obs", &demo.obs), ("next_obs", &demo.next_obs)] {
+            let g = group
+                .create_group(sub)
+                .map_err(|e| self.err(name, sub, e))?;
+            for (key, values) in items {
+                put2(&g, key, values, self.compress)?;
+            }
+        }
+        self.total += len as i64;
+        Ok(())
+    }
+
+    /// Writes `data` attrs (`total`, `env_args`) and the masks, closes the file and renames it.
+    pub fn finish(
+        mut self,
+        env_args: &str,
+        masks: &BTreeMap<String, Vec<String>>,
+    ) -> Result<PathBuf, DataError> {
+        let file = self.file.take().expect("writer used after finish");
+        let err = |key: &str, e: &dyn std::fmt::Display| {
+            DataError::file(&self.partial, e.to_string()).key(key)
+        };
+        let data = file.group("data").map_err(|e| err("data", &e))?;
+        data.new_attr::<i64>()
+            .create("total")
+            .and_then(|a| a.write_scalar(&self.total))
+            .map_err(|e| err("data.attrs/total", &e))?;
+        let env_args_value =
+            VarLenUnicode::from_str(env_args).map_err(|e| err("data.attrs/env_args", &e))?;
+        data.new_attr::<VarLenUnicode>()
+            .create("env_args")
+            .and_then(|a| a.write_scalar(&env_args_value))
+            .map_err(|e| err("data.attrs/env_args", &e))?;
+        if !masks.is_empty() {
+            let group = file.create_group("mask").map_err(|e| err("mask", &e))?;
+            for (key, demos) in masks {
+                // robomimic writes masks as numpy bytes arrays (fixed-length strings).
+                let values = demos
+                    .iter()
+                    .map(|d| FixedAscii::<64>::from_ascii(d.as_bytes()))
+                    .collect::<Result<Vec<_>, _>>()
+                    .map_err(|e| err(&format!("mask/{key}"), &e))?;
+                group
+                    .new_dataset_builder()
+                    .with_data(&Array1::from(values))
+                    .create(key.as_str())
+                    .map_err(|e| err(&format!("mask/{key}"), &e))?;
+            }
+        }
+        file.close().map_err(|e| err("", &e))?;
+        std::fs::rename(&self.partial, &self.path).map_err(|e| {
+            DataError::file(
+                &self.path,
+                format!("cannot rename the finished file into place: {e}"),
+            )
+        })?;
+        Ok(self.path.clone())
+    }
+}
+
+impl Drop for RobomimicWriter {
+    fn drop(&mut self) {
+        if let Some(file) = self.file.take() {
+            drop(file);
+            let _ = std::fs::remove_file(&self.partial);
+        }
+    }
+}

@@ -1,0 +1,465 @@
+"""A robosuite env worker driven over stdin/stdout (`python -m dtpipe_sim.worker`).
+
+Every message in both directions is a frame: a 4-byte little-endian unsigned length, then
+that many bytes of UTF-8 JSON holding one object. The protocol is specified in
+schemas/env-protocol.md; this module is its reference implementation.
+
+stdout carries frames only. robosuite and MuJoCo print and log freely, so the frame
+stream gets a private duplicate of fd 1 and fd 1 itself (and sys.stdout) is pointed at
+stderr before robosuite is imported.
+"""
+
+import json
+import os
+import struct
+import sys
+import time
+import traceback
+from copy import deepcopy
+
+PROTOCOL_VERSION = 1
+MAX_FRAME_BYTES = 64 * 1024 * 1024
+
+# Short task names used on dtpipe's command line -> robosuite env names.
+TASKS = {"lift": "Lift", "can": "PickPlaceCan"}
+
+# Set by robomimic's EnvRobosuite on every env it builds (low-dim, no rendering), so they
+# are part of the stored env_kwargs and are forced the same way when building from them.
+ROBOMIMIC_FORCED_KWARGS = {
+    "has_renderer": False,
+    "has_offscreen_renderer": False,
+    "ignore_done": True,
+    "use_object_obs": True,
+    "use_camera_obs": False,
+    "camera_depths": False,
+}
+
+ROBOSUITE_ENV_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
+
+
+class RequestError(Exception):
+    """A request that cannot be served; answered with ok:false and the worker keeps serving."""
+
+
+class FrameStream:
+    """Length-prefixed JSON frames over a pair of binary streams."""
+
+    def __init__(self, reader, writer):
+        self.reader = reader
+        self.writer = writer
+
+    def _read_exact(self, n):
+        chunks = []
+        remaining = n
+        while remaining > 0:
+            chunk = self.reader.read(remaining)
+            if not chunk:
+                break
+            chunks.append(chunk)
+            remaining -= len(chunk)
+        return b"".join(chunks)
+
+    def read_frame(self):
+        """Returns the payload bytes, or None on a clean EOF between frames."""
+        header = self._read_exact(4)
+        if not header:
+            return None
+        if len(header) < 4:
+            raise EOFError("stdin closed inside a frame header")
+        (length,) = struct.unpack("<I", header)
+        if length > MAX_FRAME_BYTES:
+            # The stream cannot be re-synchronised after a bogus length.
+            raise OverflowError(f"frame of {length} bytes exceeds the {MAX_FRAME_BYTES}-byte limit")
+        payload = self._read_exact(length)
+        if len(payload) < length:
+            raise EOFError(f"stdin closed inside a frame ({len(payload)} of {length} bytes)")
+        return payload
+
+    def write_frame(self, obj):
+        data = json.dumps(obj, allow_nan=False, separators=(",", ":")).encode("utf-8")
+        self.writer.write(struct.pack("<I", len(data)) + data)
+        self.writer.flush()
+
+
+def _floats(values):
+    return [float(v) for v in values]
+
+
+def _float_list(value, name, length=None):
+    if not isinstance(value, list) or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in value
+    ):
+        raise RequestError(f"'{name}' must be a list of numbers")
+    if length is not None and len(value) != length:
+        raise RequestError(f"'{name}' must have {length} values, got {len(value)}")
+    import numpy as np
+
+    arr = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise RequestError(f"'{name}' contains non-finite values")
+    return arr
+
+
+class SimWorker:
+    """Holds one robosuite env and serves the protocol's ops on it."""
+
+    def __init__(self):
+        self.env = None
+        self.env_args = None
+        self.task = None
+        self.closing = False
+
+    # ----- env construction -------------------------------------------------------------
+
+    @staticmethod
+    def default_env_args(task):
+        import robosuite
+        from robosuite.controllers import load_part_controller_config
+        from robosuite.controllers.composite.composite_controller_factory import (
+            refactor_composite_controller_config,
+        )
+
+        if task not in TASKS:
+            raise RequestError(f"unknown task '{task}'; expected one of {sorted(TASKS)}")
+        # The classic 1.4-style OSC_POSE arm controller, in robosuite 1.5's composite form.
+        controller = refactor_composite_controller_config(
+            load_part_controller_config(default_controller="OSC_POSE"), "Panda", ["right"]
+        )
+        env_kwargs = {
+            "has_renderer": False,
+            "has_offscreen_renderer": False,
+            "ignore_done": True,
+            "use_object_obs": True,
+            "use_camera_obs": False,
+            "control_freq": 20,
+            "controller_configs": controller,
+            "robots": ["Panda"],
+            "camera_depths": False,
+            "reward_shaping": False,
+        }
+        return {
+            "env_name": TASKS[task],
+            "env_version": robosuite.__version__,
+            "type": ROBOSUITE_ENV_TYPE,
+            "env_kwargs": env_kwargs,
+        }
+
+    @staticmethod
+    def _build(env_args):
+        import robosuite
+        from robosuite.controllers.composite.composite_controller_factory import (
+            refactor_composite_controller_config,
+        )
+
+        if not isinstance(env_args, dict):
+            raise RequestError("'env_args' must be an object")
+        for key in ("env_name", "type", "env_kwargs"):
+            if key not in env_args:
+                raise RequestError(f"'env_args' lacks '{key}'")
+        if env_args["type"] != ROBOSUITE_ENV_TYPE:
+            raise RequestError(
+                f"'env_args.type' is {env_args['type']!r}; only robosuite envs (type 1) are supported"
+            )
+        if not isinstance(env_args["env_kwargs"], dict):
+            raise RequestError("'env_args.env_kwargs' must be an object")
+
+        stored = deepcopy(env_args)
+        stored["env_kwargs"].update(ROBOMIMIC_FORCED_KWARGS)
+        kwargs = deepcopy(stored["env_kwargs"])
+        robots = kwargs.get("robots")
+        if robots is None:
+            raise RequestError("'env_args.env_kwargs' lacks 'robots'")
+        robot = robots if isinstance(robots, str) else robots[0]
+        # Files written by robosuite <= 1.4 hold a bare arm config ({"type": "OSC_POSE", ...}).
+        if isinstance(kwargs.get("controller_configs"), dict):
+            kwargs["controller_configs"] = refactor_composite_controller_config(
+                kwargs["controller_configs"], robot, ["right"]
+            )
+        env = robosuite.make(stored["env_name"], **kwargs)
+        # robomimic activates these on every env; keeps obs keys identical to its datasets.
+        for name in env.observation_names:
+            if "joint_pos" in name or "eef_vel" in name:
+                env.modify_observable(observable_name=name, attribute="active", modifier=True)
+        return env, stored
+
+    # ----- helpers ----------------------------------------------------------------------
+
+    def _require_env(self):
+        if self.env is None:
+            raise RequestError("no env: send 'make' first")
+        return self.env
+
+    def _obs(self, raw=None):
+        """robomimic's low-dim obs dict: 'object' plus every robot0_* key but proprio-state."""
+        import numpy as np
+
+        env = self.env
+        if raw is None:
+            raw = env._get_observations(force_update=True)
+        out = {"object": _floats(np.ravel(raw["object-state"]))}
+        for robot in env.robots:
+            prefix = robot.robot_model.naming_prefix
+            for key, value in raw.items():
+                if key.startswith(prefix) and key not in out and not key.endswith("proprio-state"):
+                    out[key] = _floats(np.ravel(value))
+        return out
+
+    def _object_layout(self):
+        """Where each named object observable sits inside 'object' (robosuite's
+        object-state concatenates the active object-modality observables in this order)."""
+        import numpy as np
+
+        layout, offset = [], 0
+        for name, observable in self.env._observables.items():
+            if observable.modality == "object" and observable.is_enabled() and observable.is_active():
+                dim = int(np.size(observable.obs))
+                layout.append({"name": name, "offset": offset, "dim": dim})
+                offset += dim
+        return layout
+
+    def _state(self):
+        return _floats(self.env.sim.get_state().flatten())
+
+    def _gripper_action(self):
+        robot = self.env.robots[0]
+        return _floats(robot.gripper["right"].current_action)
+
+    def _seed(self, seed):
+        import numpy as np
+
+        # Everything robosuite 1.5 samples at reset (placement, init noise, cube size) draws
+        # from env.rng, a Generator shared by reference with the samplers: re-seeding it in
+        # place reaches all of them. numpy's global RNG is seeded too for anything else.
+        fresh = np.random.default_rng(seed)
+        self.env.rng.bit_generator.state = fresh.bit_generator.state
+        np.random.seed(np.random.SeedSequence(seed).generate_state(4))
+
+    def _resync_controllers(self, initial_qpos, gripper_action):
+        """Re-sync the controller state that the flattened MuJoCo state does not hold.
+
+        OSC's nullspace term pulls the arm toward the joint positions it had when the
+        episode began (initial_qpos); without them the current ones stand in, which is exact
+        only at the episode's first step. The gripper ramps its command (current_action)
+        across steps, so it must be restored to replay the next step.
+        """
+        import numpy as np
+
+        robot = self.env.robots[0]
+        arm = robot.part_controllers["right"]
+        arm.update(force=True)  # refresh the cached joint and eef state from the new sim state
+        if initial_qpos is None:
+            initial_qpos = np.array(self.env.sim.data.qpos[arm.qpos_index])
+        # Nullspace target (resets the goal too), then force a fresh update on the next step.
+        arm.update_initial_joints(initial_qpos)
+        arm.reset_goal()
+        arm.new_update = True
+        grip = robot.part_controllers["right_gripper"]
+        grip.update(force=True)
+        grip.reset_goal()
+        grip.new_update = True
+        if gripper_action is not None:
+            robot.gripper["right"].current_action = np.array(gripper_action, dtype=np.float64)
+
+    # ----- ops --------------------------------------------------------------------------
+
+    def op_ping(self, req):
+        return {"protocol": PROTOCOL_VERSION}
+
+    def op_make(self, req):
+        if "env_args" in req and "task" in req:
+            raise RequestError("'make' takes either 'task' or 'env_args', not both")
+        if "env_args" in req:
+            env_args = req["env_args"]
+            task = next((t for t, name in TASKS.items() if isinstance(env_args, dict)
+                         and env_args.get("env_name") == name), None)
+        elif "task" in req:
+            task = req["task"]
+            env_args = self.default_env_args(task)
+        else:
+            raise RequestError("'make' needs 'task' (lift|can) or 'env_args'")
+        if self.env is not None:
+            self.env.close()
+            self.env = None
+        env, stored = self._build(env_args)
+        self.env, self.env_args, self.task = env, stored, task
+        env.reset()
+        obs = self._obs()
+        return {
+            "env_args": deepcopy(stored),
+            "action_dim": int(env.action_dim),
+            "obs_keys": {k: len(v) for k, v in obs.items()},
+            "state_dim": len(self._state()),
+        }
+
+    def op_reset(self, req):
+        env = self._require_env()
+        seed = req.get("seed")
+        if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0 or seed >= 2**64:
+            raise RequestError("'reset' needs 'seed', an integer in [0, 2^64)")
+        self._seed(seed)
+        env.reset()
+        # reset()'s own forced obs update leaves object-to-eef obs at zero (their inputs are
+        # not cached yet); the second update in _obs fills them.
+        return {"obs": self._obs(), "state": self._state(), "model_xml": env.sim.model.get_xml()}
+
+    def op_reset_to(self, req):
+        env = self._require_env()
+        if "state" not in req:
+            raise RequestError("'reset_to' needs 'state'")
+        state = _float_list(req["state"], "state")
+        initial_state = req.get("initial_state")
+        if initial_state is not None:
+            initial_state = _float_list(initial_state, "initial_state")
+        gripper_action = req.get("gripper_action")
+        if gripper_action is not None:
+            gripper_action = _float_list(gripper_action, "gripper_action")
+            # dof values as after a reset, or one per finger joint as 'step' reports it.
+            gripper = env.robots[0].gripper["right"]
+            allowed = {gripper.dof, len(gripper.init_qpos)}
+            if gripper_action.shape[0] not in allowed:
+                raise RequestError(
+                    f"'gripper_action' must have {' or '.join(map(str, sorted(allowed)))} values, "
+                    f"got {gripper_action.shape[0]}"
+                )
+        if "model_xml" in req:
+            xml = req["model_xml"]
+            if not isinstance(xml, str) or not xml:
+                raise RequestError("'model_xml' must be a non-empty string")
+            # robomimic's procedure: reset, then rebuild the sim from the stored model.
+            env.reset()
+            env.reset_from_xml_string(env.edit_model_xml(xml))
+            env.sim.reset()
+        expected = env.sim.get_state().flatten().shape[0]
+        if state.shape[0] != expected:
+            raise RequestError(f"'state' has {state.shape[0]} values; this env's state has {expected}")
+        if initial_state is not None and initial_state.shape[0] != expected:
+            raise RequestError(
+                f"'initial_state' has {initial_state.shape[0]} values; this env's state has {expected}"
+            )
+        env.sim.set_state_from_flattened(state)
+        env.sim.forward()
+        initial_qpos = None
+        if initial_state is not None:
+            # Flattened state layout: [time, qpos (nq), qvel (nv)].
+            qpos = initial_state[1 : 1 + env.sim.model.nq]
+            initial_qpos = qpos[env.robots[0].part_controllers["right"].qpos_index]
+        self._resync_controllers(initial_qpos, gripper_action)
+        return {"obs": self._obs()}
+
+    def op_step(self, req):
+        env = self._require_env()
+        if "action" not in req:
+            raise RequestError("'step' needs 'action'")
+        action = _float_list(req["action"], "action", int(env.action_dim))
+        raw, reward, done, _info = env.step(action)
+        return {
+            "obs": self._obs(raw),
+            "reward": float(reward),
+            "success": bool(env._check_success()),
+            "done": bool(done),
+            "state": self._state(),
+            "gripper_action": self._gripper_action(),
+        }
+
+    def op_get_state(self, req):
+        self._require_env()
+        return {"state": self._state()}
+
+    def op_model_xml(self, req):
+        env = self._require_env()
+        return {"model_xml": env.sim.model.get_xml()}
+
+    def op_env_args(self, req):
+        self._require_env()
+        return {"env_args": deepcopy(self.env_args)}
+
+    def op_info(self, req):
+        env = self._require_env()
+        robot = env.robots[0]
+        info = {
+            "env_name": self.env_args["env_name"],
+            "task": self.task,
+            "timestep": int(env.timestep),
+            "control_freq": float(env.control_freq),
+            "gripper_speed": float(robot.gripper["right"].speed),
+            "gripper_action": self._gripper_action(),
+            "object_layout": self._object_layout(),
+        }
+        arena = getattr(env.model, "mujoco_arena", None)
+        if hasattr(arena, "table_offset"):
+            info["table_height"] = float(arena.table_offset[2])
+        if self.env_args["env_name"].startswith("PickPlace"):
+            can_id = env.object_to_id["can"]
+            info["target_bin_pos"] = _floats(env.target_bin_placements[can_id])
+        return info
+
+    def op_close(self, req):
+        self.closing = True
+        return {}
+
+    def op_crash(self, req):
+        os._exit(3)
+
+    def op_hang(self, req):
+        while True:
+            time.sleep(3600)
+
+    def handle(self, payload):
+        """One request payload -> one response object. Never raises for a bad request."""
+        try:
+            req = json.loads(payload.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError) as exc:
+            return {"ok": False, "error": f"request is not valid UTF-8 JSON: {exc}"}
+        if not isinstance(req, dict):
+            return {"ok": False, "error": "request must be a JSON object"}
+        op = req.get("op")
+        if not isinstance(op, str):
+            return {"ok": False, "error": "request lacks a string 'op'"}
+        handler = getattr(self, f"op_{op}", None)
+        if handler is None:
+            return {"ok": False, "error": f"unknown op '{op}'"}
+        try:
+            result = handler(req)
+        except RequestError as exc:
+            return {"ok": False, "error": str(exc)}
+        except Exception as exc:  # a failing env must not take the worker down
+            traceback.print_exc(file=sys.stderr)
+            return {"ok": False, "error": f"{op} failed: {type(exc).__name__}: {exc}"}
+        return {"ok": True, **result}
+
+
+def serve(stream, worker):
+    while True:
+        payload = stream.read_frame()
+        if payload is None:
+            return
+        response = worker.handle(payload)
+        try:
+            stream.write_frame(response)
+        except ValueError as exc:  # NaN or inf from a blown-up simulation
+            stream.write_frame({"ok": False, "error": f"response not serialisable: {exc}"})
+        if worker.closing:
+            if worker.env is not None:
+                worker.env.close()
+            return
+
+
+def main():
+    # Private handle on the real stdout for frames; everything else printed goes to stderr.
+    frames_out = os.fdopen(os.dup(1), "wb", buffering=0)
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    stream = FrameStream(sys.stdin.buffer, frames_out)
+    try:
+        serve(stream, SimWorker())
+    except (EOFError, OverflowError) as exc:
+        print(f"dtpipe_sim.worker: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except BrokenPipeError:
+        sys.exit(0)
+    sys.exit(0)
+
+
+if __name__ == "__main__":
+    main()
