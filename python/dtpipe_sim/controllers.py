@@ -17,6 +17,7 @@ Run `python -m dtpipe_sim.controllers --help` to measure success rates through a
 
 import argparse
 import math
+import sys
 import time
 from dataclasses import asdict, dataclass, replace
 
@@ -43,7 +44,9 @@ class Skill:
 
 
 # Named skills. ph: one proficient operator. mh: better/okay/worse operators (two each in a
-# collection, see operator_skill). mg: machine policies of graded competence.
+# collection, see operator_skill). mg-1..mg-4: machine policies of graded competence, run for
+# 150 steps, meant to be used in equal shares; they differ per task because Can's plan is
+# three times longer than Lift's (a proficient Can episode already needs ~120 steps).
 PRESETS = {
     "ph": Skill(gain=1.0, noise_std=0.02),
     "mh-better": Skill(gain=0.8, noise_std=0.05, hesitation_prob=0.02, regrasp_prob=0.05),
@@ -51,11 +54,35 @@ PRESETS = {
                      target_error=0.004),
     "mh-worse": Skill(gain=0.45, max_speed=0.8, noise_std=0.2, hesitation_prob=0.06,
                       hesitation_steps=10, regrasp_prob=0.3, target_error=0.008),
-    "mg-1": Skill(gain=0.7, noise_std=0.3, target_error=0.012),
-    "mg-2": Skill(gain=0.6, noise_std=0.5, target_error=0.018),
-    "mg-3": Skill(gain=0.5, noise_std=0.7, target_error=0.025),
-    "mg-4": Skill(gain=0.4, noise_std=1.0, target_error=0.035),
 }
+MG_PRESETS = {
+    "lift": {
+        "mg-1": Skill(gain=0.6, noise_std=0.5, target_error=0.018),
+        "mg-2": Skill(gain=0.55, noise_std=0.6, target_error=0.021),
+        "mg-3": Skill(gain=0.5, noise_std=0.7, target_error=0.025),
+        "mg-4": Skill(gain=0.4, noise_std=1.0, target_error=0.035),
+    },
+    "can": {
+        "mg-1": Skill(gain=1.0, noise_std=0.15, target_error=0.006),
+        "mg-2": Skill(gain=1.0, noise_std=0.25, target_error=0.01),
+        "mg-3": Skill(gain=1.0, noise_std=0.35, target_error=0.012),
+        "mg-4": Skill(gain=0.9, noise_std=0.45, target_error=0.018),
+    },
+}
+MG_HORIZON = 150
+
+
+def skill_for(task, name):
+    """The named preset for `task` (ph, mh-better, mh-okay, mh-worse, mg-1..mg-4)."""
+    if name in PRESETS:
+        return PRESETS[name]
+    if name in MG_PRESETS.get(task, {}):
+        return MG_PRESETS[task][name]
+    raise ValueError(f"no skill preset '{name}' for task '{task}'")
+
+
+def preset_names(task):
+    return list(PRESETS) + list(MG_PRESETS.get(task, {}))
 
 
 def operator_skill(level, index):
@@ -357,33 +384,37 @@ def main(argv=None):
     parser.add_argument("--task", choices=sorted(CONTROLLERS), action="append",
                         help="task to measure (repeatable; default both)")
     parser.add_argument("--skill", action="append",
-                        help=f"preset name (repeatable; default all): {', '.join(PRESETS)}")
+                        help="preset name (repeatable; default all): ph, mh-better, mh-okay, "
+                             "mh-worse, mg-1..mg-4")
     parser.add_argument("--noise", type=float, action="append", default=[],
                         help="also measure the ph skill with this Gaussian action noise std (repeatable)")
     parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--horizon", type=int, action="append",
-                        help="episode horizon per task in --task order (default 200 lift, 400 can)")
+    parser.add_argument("--horizon", type=int, help="episode horizon for every setting "
+                        f"(default 200 Lift, 400 Can; {MG_HORIZON} for mg presets)")
     parser.add_argument("--seed", type=int, default=0, help="episode i uses seed + i")
     args = parser.parse_args(argv)
 
     tasks = args.task or ["lift", "can"]
     default_horizon = {"lift": 200, "can": 400}
-    horizons = dict(zip(tasks, args.horizon or [default_horizon[t] for t in tasks]))
-    settings = [(name, PRESETS[name]) for name in (args.skill or list(PRESETS))]
-    settings += [(f"ph, noise {n}", replace(PRESETS["ph"], noise_std=n)) for n in args.noise]
+
+    def settings(task):
+        for name in args.skill or preset_names(task):
+            horizon = MG_HORIZON if name.startswith("mg") else default_horizon[task]
+            yield name, skill_for(task, name), args.horizon or horizon
+        for n in args.noise:
+            yield f"ph, noise {n}", replace(PRESETS["ph"], noise_std=n), args.horizon or default_horizon[task]
 
     print("| task | skill | horizon | episodes | success | mean steps to success |")
     print("|---|---|---|---|---|---|")
     with WorkerClient() as client:
         for task in tasks:
-            for name, skill in settings:
+            for name, skill, horizon in settings(task):
                 start = time.time()
-                r = measure(client, task, skill, args.episodes, horizons[task], args.seed)
+                r = measure(client, task, skill, args.episodes, horizon, args.seed)
                 mean = "-" if r["mean_steps_to_success"] is None else f"{r['mean_steps_to_success']:.0f}"
-                print(f"| {task} | {name} | {horizons[task]} | {args.episodes} | "
+                print(f"| {task} | {name} | {horizon} | {args.episodes} | "
                       f"{100 * r['success_rate']:.0f}% | {mean} |", flush=True)
-                print(f"  ({time.time() - start:.0f} s; {asdict(skill)})", file=__import__("sys").stderr)
-
+                print(f"  ({time.time() - start:.0f} s; {asdict(skill)})", file=sys.stderr)
 
 if __name__ == "__main__":
     main()

@@ -164,6 +164,8 @@ class SimWorker:
             raise RequestError("'env_args.env_kwargs' must be an object")
 
         stored = deepcopy(env_args)
+        # As robomimic's serialize(): the version of the robosuite that actually runs it.
+        stored["env_version"] = robosuite.__version__
         stored["env_kwargs"].update(ROBOMIMIC_FORCED_KWARGS)
         kwargs = deepcopy(stored["env_kwargs"])
         robots = kwargs.get("robots")
@@ -189,13 +191,16 @@ class SimWorker:
             raise RequestError("no env: send 'make' first")
         return self.env
 
-    def _obs(self, raw=None):
-        """robomimic's low-dim obs dict: 'object' plus every robot0_* key but proprio-state."""
+    def _obs(self):
+        """robomimic's low-dim obs dict: 'object' plus every robot0_* key but proprio-state,
+        computed from the current sim state."""
         import numpy as np
 
         env = self.env
-        if raw is None:
-            raw = env._get_observations(force_update=True)
+        # Two forced updates: in the first, observables derived from others (object-to-eef)
+        # read the cache before their inputs are refreshed.
+        env._get_observations(force_update=True)
+        raw = env._get_observations(force_update=True)
         out = {"object": _floats(np.ravel(raw["object-state"]))}
         for robot in env.robots:
             prefix = robot.robot_model.naming_prefix
@@ -298,8 +303,6 @@ class SimWorker:
             raise RequestError("'reset' needs 'seed', an integer in [0, 2^64)")
         self._seed(seed)
         env.reset()
-        # reset()'s own forced obs update leaves object-to-eef obs at zero (their inputs are
-        # not cached yet); the second update in _obs fills them.
         return {"obs": self._obs(), "state": self._state(), "model_xml": env.sim.model.get_xml()}
 
     def op_reset_to(self, req):
@@ -351,10 +354,14 @@ class SimWorker:
         if "action" not in req:
             raise RequestError("'step' needs 'action'")
         action = _float_list(req["action"], "action", int(env.action_dim))
-        raw, reward, done, _info = env.step(action)
+        _raw, _reward, done, _info = env.step(action)
+        # robosuite's step obs are sampled at a drifting physics substep (mm behind the final
+        # state), and after mj_step the kinematics lag qpos by one substep. robomimic's
+        # datasets hold obs computed from each stored state (as reset_to does), so do that.
+        env.sim.forward()
         return {
-            "obs": self._obs(raw),
-            "reward": float(reward),
+            "obs": self._obs(),
+            "reward": float(env.reward()),  # of the final state, as robomimic's datasets
             "success": bool(env._check_success()),
             "done": bool(done),
             "state": self._state(),

@@ -233,6 +233,17 @@ def test_reset_to_without_model_and_bad_fields(lift_worker):
     assert_serving(lift_worker)
 
 
+def test_step_obs_describe_the_state_after_the_step(can_worker):
+    """obs must be a function of the returned state (robomimic's datasets are): compare a
+    step's obs with the obs that reset_to computes for the same state."""
+    can_worker.call("reset", seed=9)
+    for _ in range(6):
+        step = can_worker.call("step", action=[1.0, 0.5, 0.2, 0, 0, 0, 1])
+    again = can_worker.call("reset_to", state=step["state"])["obs"]
+    for key in ("object", "robot0_eef_pos", "robot0_joint_pos", "robot0_joint_vel"):
+        assert np.max(np.abs(np.subtract(step["obs"][key], again[key]))) < 1e-9, key
+
+
 def test_can_reset_obs_info_and_state(can_worker):
     made = can_worker.made
     assert made["env_args"]["env_name"] == "PickPlaceCan"
@@ -245,6 +256,18 @@ def test_can_reset_obs_info_and_state(can_worker):
     assert np.linalg.norm(rel_value) > 0.05  # filled in, not the zeros of a single update
     pos = layout["Can_pos"]
     can_pos = reset["obs"]["object"][pos["offset"] : pos["offset"] + 3]
-    assert can_pos[2] > info["table_height"]
+    assert can_pos[2] > info["target_bin_pos"][2]  # resting in a bin, above the bins' floor level
     assert len(info["target_bin_pos"]) == 3
     assert can_worker.call("reset", seed=4)["state"] == reset["state"]
+
+
+def test_can_one_step_replay(can_worker):
+    xml, states, actions, grips, next_obs = rollout(can_worker, 23, 12, np.random.default_rng(2))
+    for t in (0, 6, 11):
+        can_worker.call(
+            "reset_to", state=states[t], model_xml=xml, initial_state=states[0], gripper_action=grips[t]
+        )
+        step = can_worker.call("step", action=actions[t])
+        assert np.max(np.abs(np.subtract(step["state"], states[t + 1])[1:])) < REPLAY_TOL
+        for key, value in step["obs"].items():
+            assert np.max(np.abs(np.subtract(value, next_obs[t][key]))) < 100 * REPLAY_TOL, key

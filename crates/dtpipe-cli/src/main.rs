@@ -1,1 +1,56 @@
-fn main() {}
+//! `dtpipe`: the command line over dtpipe's stage crates. Each subcommand parses its flags and
+//! calls into a library crate; no pipeline logic lives here.
+
+mod inspect;
+mod preprocess;
+mod synth;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "dtpipe",
+    version,
+    about = "Return-conditioned imitation learning on robot demonstrations"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// robomimic HDF5 files → a Parquet dataset of steps and context windows with a manifest.
+    Preprocess(preprocess::Args),
+    /// Print what a robomimic HDF5 file or a dtpipe dataset directory holds.
+    Inspect(inspect::Args),
+    /// Write a small robomimic-layout file from dtpipe's toy kinematic world (no simulator):
+    /// for tests and quick demos, not for training real policies.
+    Synth(synth::Args),
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("DTPIPE_LOG")
+                .unwrap_or_else(|_| "info".into()),
+        )
+        .with_target(false)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Preprocess(args) => preprocess::run(args),
+        Command::Inspect(args) => inspect::run(args),
+        Command::Synth(args) => synth::run(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,167 @@
+use std::path::PathBuf;
+
+use anyhow::Result;
+use dtpipe_core::{RewardSpec, percentiles_0_to_100};
+use dtpipe_dataset::{MANIFEST_FILE, Manifest};
+use dtpipe_robomimic::RobomimicFile;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// A robomimic HDF5 file, or a dataset directory written by `dtpipe preprocess`.
+    path: PathBuf,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    if args.path.is_dir() && args.path.join(MANIFEST_FILE).exists() {
+        inspect_dataset(&args.path)
+    } else {
+        inspect_hdf5(&args.path)
+    }
+}
+
+fn quantiles(p: &[f32]) -> String {
+    if p.is_empty() {
+        return "-".into();
+    }
+    format!(
+        "p0 {:.1}  p25 {:.1}  p50 {:.1}  p75 {:.1}  p95 {:.1}  p100 {:.1}",
+        p[0], p[25], p[50], p[75], p[95], p[100]
+    )
+}
+
+fn inspect_hdf5(path: &std::path::Path) -> Result<()> {
+    let file = RobomimicFile::open(path)?;
+    let demos = file.demo_names();
+    println!("{}", path.display());
+    let env: serde_json::Value = serde_json::from_str(file.env_args()).unwrap_or_default();
+    println!(
+        "  env        {} (version {})",
+        env["env_name"].as_str().unwrap_or("?"),
+        env["env_version"].as_str().unwrap_or("?")
+    );
+    let lens = demos
+        .iter()
+        .map(|d| file.demo_len(d))
+        .collect::<Result<Vec<_>, _>>()?;
+    let steps: usize = lens.iter().sum();
+    println!(
+        "  demos      {} ({} steps; length min {} / mean {:.1} / max {}; total attr {})",
+        demos.len(),
+        steps,
+        lens.iter().min().unwrap_or(&0),
+        steps as f64 / lens.len().max(1) as f64,
+        lens.iter().max().unwrap_or(&0),
+        file.total().map_or("missing".into(), |t| t.to_string())
+    );
+    if let Some(first) = demos.first() {
+        println!("  obs keys   (of {first})");
+        for (key, dim) in file.obs_keys(first)? {
+            println!("    {key:<28} {dim}");
+        }
+    }
+    println!("  masks");
+    for (key, names) in file.masks() {
+        println!("    {key:<28} {} demos", names.len());
+    }
+    // Success and returns need the rewards: read them with no obs keys.
+    let spec = RewardSpec::default();
+    let mut returns = Vec::with_capacity(demos.len());
+    let mut successes = 0;
+    for demo in demos {
+        let d = file.read_demo(demo, &[])?;
+        let shaped = spec.shape(&d.rewards, &d.dones);
+        successes += usize::from(shaped.success_step.is_some());
+        returns.push(shaped.episode_return());
+    }
+    println!("  successes  {successes} of {} demos", demos.len());
+    println!(
+        "  returns    (semi-sparse, H = 500) {}",
+        quantiles(&percentiles_0_to_100(&returns))
+    );
+    Ok(())
+}
+
+fn inspect_dataset(dir: &std::path::Path) -> Result<()> {
+    let m = Manifest::load(dir)?;
+    println!(
+        "{} (dtpipe dataset v{}, written by dtpipe {})",
+        dir.display(),
+        m.format_version,
+        m.dtpipe_version
+    );
+    for input in &m.inputs {
+        println!(
+            "  source {:<6} {} ({} of {} demos{}) sha256 {}",
+            input.tag,
+            input.file,
+            input.demos_used,
+            input.demos_in_file,
+            input
+                .filter_key
+                .as_ref()
+                .map_or(String::new(), |k| format!(", mask {k}")),
+            &input.sha256[..12]
+        );
+    }
+    let keys: Vec<String> = m
+        .obs_keys
+        .iter()
+        .map(|k| format!("{}[{}]", k.name, k.dim))
+        .collect();
+    println!(
+        "  obs        {} = {} dims; action {} dims; token {} dims",
+        keys.join(" "),
+        m.obs_dim,
+        m.action_dim,
+        m.token_dim
+    );
+    println!("  reward     {:?}", m.reward);
+    println!(
+        "  split      {} train / {} valid episodes ({})",
+        m.split.train_episodes, m.split.valid_episodes, m.split.rule
+    );
+    println!(
+        "  {:<8} {:>8} {:>9} {:>10}  returns (training split)",
+        "source", "episodes", "steps", "successes"
+    );
+    for (source, c) in &m.counts_per_source {
+        let p = m
+            .returns
+            .per_source
+            .get(source)
+            .map(|r| quantiles(&r.percentiles))
+            .unwrap_or_default();
+        println!(
+            "  {source:<8} {:>8} {:>9} {:>10}  {p}",
+            c.episodes, c.steps, c.successful_episodes
+        );
+    }
+    let c = &m.counts;
+    println!(
+        "  {:<8} {:>8} {:>9} {:>10}  {}",
+        "all",
+        c.episodes,
+        c.steps,
+        c.successful_episodes,
+        quantiles(&m.returns.overall.percentiles)
+    );
+    let bytes = |shards: &[dtpipe_dataset::manifest::Shard]| {
+        shards.iter().map(|s| s.bytes).sum::<u64>() as f64 / 1e6
+    };
+    println!(
+        "  steps      {} rows in {} files, {:.1} MB",
+        m.steps.rows,
+        m.steps.shards.len(),
+        bytes(&m.steps.shards)
+    );
+    for w in &m.windows {
+        println!(
+            "  windows    k={:<3} {} rows in {} files, {:.1} MB",
+            w.k,
+            w.rows,
+            w.shards.len(),
+            bytes(&w.shards)
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,150 @@
+//! `manifest.json`: what a dataset directory holds, readable without dtpipe.
+//! Its JSON Schema is `schemas/manifest.schema.json`.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{Context, Result, bail};
+use dtpipe_core::{FeatureStats, RewardSpec};
+use serde::{Deserialize, Serialize};
+
+pub const MANIFEST_FILE: &str = "manifest.json";
+pub const FORMAT: &str = "dtpipe-dataset";
+pub const FORMAT_VERSION: u32 = 1;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub format_version: u32,
+    pub dtpipe_version: String,
+    pub inputs: Vec<InputInfo>,
+    pub obs_keys: Vec<ObsKey>,
+    pub obs_dim: usize,
+    pub action_dim: usize,
+    /// obs ‖ previous action ‖ rtg.
+    pub token_dim: usize,
+    pub token_layout: Vec<String>,
+    pub reward: RewardSpec,
+    pub split: Split,
+    pub counts: Counts,
+    pub counts_per_source: BTreeMap<String, Counts>,
+    /// Over the steps of the training split.
+    pub stats: Stats,
+    /// Per-episode returns (RTG at t = 0) over the training split.
+    pub returns: Returns,
+    pub seed: u64,
+    pub shard_rows: usize,
+    pub steps: StepsTable,
+    pub windows: Vec<WindowsTable>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InputInfo {
+    /// The `source` tag of this input's rows.
+    pub tag: String,
+    /// The file's name as given (not its full path).
+    pub file: String,
+    pub sha256: String,
+    pub bytes: u64,
+    /// The file's `env_args`, parsed from its JSON string; not interpreted by preprocess.
+    pub env_args: serde_json::Value,
+    pub demos_in_file: usize,
+    /// The demos used (all, or those in `filter_key`).
+    pub demos_used: usize,
+    pub filter_key: Option<String>,
+    pub masks: Vec<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ObsKey {
+    pub name: String,
+    pub dim: usize,
+    /// Where the key starts in the concatenated `obs` vector.
+    pub offset: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Split {
+    pub rule: String,
+    pub train_episodes: usize,
+    pub valid_episodes: usize,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Counts {
+    pub episodes: usize,
+    pub steps: usize,
+    pub successful_episodes: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Stats {
+    pub obs: FeatureStats,
+    pub action: FeatureStats,
+    pub rtg: FeatureStats,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReturnDistribution {
+    pub episodes: usize,
+    /// p0, p1, ..., p100 (linear interpolation); empty when there are no episodes.
+    pub percentiles: Vec<f32>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Returns {
+    pub overall: ReturnDistribution,
+    pub per_source: BTreeMap<String, ReturnDistribution>,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Shard {
+    /// Relative to the dataset directory.
+    pub path: String,
+    pub rows: u64,
+    pub bytes: u64,
+    pub sha256: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StepsTable {
+    pub partitioning: Vec<String>,
+    pub rows: u64,
+    pub shards: Vec<Shard>,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WindowsTable {
+    pub k: usize,
+    pub rows: u64,
+    pub shards: Vec<Shard>,
+}
+
+impl Manifest {
+    /// Reads `<dir>/manifest.json` and checks its format version.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let path = dir.join(MANIFEST_FILE);
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let manifest: Manifest = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a dtpipe manifest", path.display()))?;
+        if manifest.format != FORMAT || manifest.format_version != FORMAT_VERSION {
+            bail!(
+                "{}: format {} v{} is not {FORMAT} v{FORMAT_VERSION}",
+                path.display(),
+                manifest.format,
+                manifest.format_version
+            );
+        }
+        Ok(manifest)
+    }
+
+    pub fn windows(&self, k: usize) -> Option<&WindowsTable> {
+        self.windows.iter().find(|w| w.k == k)
+    }
+
+    /// The training returns' percentile `q` (0..=100), e.g. 95 for the default target return.
+    pub fn return_percentile(&self, q: usize) -> Option<f32> {
+        self.returns.overall.percentiles.get(q).copied()
+    }
+}
