@@ -196,6 +196,51 @@ fn read_episodes(
         .collect()
 }
 
+/// The obs key dims and action dim of one input, which every input must share.
+struct InputShape {
+    path: PathBuf,
+    obs: Vec<(String, usize)>,
+    action_dim: usize,
+}
+
+impl InputShape {
+    fn of(file: &RobomimicFile, episodes: &[Episode], obs_keys: &[String]) -> Result<Self, DataError> {
+        let first = &episodes[0];
+        let dims: BTreeMap<String, usize> = file.obs_keys(&first.name)?.into_iter().collect();
+        for e in episodes {
+            if e.action_dim != first.action_dim {
+                let problem = format!("{}-dim here but {}-dim in `{}`", e.action_dim, first.action_dim, first.name);
+                return Err(DataError::file(file.path(), problem).demo(&e.name).key("actions"));
+            }
+            if e.obs_dim != first.obs_dim {
+                let problem = format!("selected obs are {}-dim here but {}-dim in `{}`", e.obs_dim, first.obs_dim, first.name);
+                return Err(DataError::file(file.path(), problem).demo(&e.name).key("obs"));
+            }
+        }
+        Ok(Self {
+            path: file.path().to_path_buf(),
+            obs: obs_keys.iter().map(|k| (k.clone(), dims[k])).collect(),
+            action_dim: first.action_dim,
+        })
+    }
+
+    fn check_same(&self, other: &InputShape) -> Result<(), DataError> {
+        let differ = |key: String, here: usize, there: usize| {
+            let problem = format!("is {here}-dim here but {there}-dim in {}", self.path.display());
+            Err(DataError::file(&other.path, problem).key(key))
+        };
+        for ((key, dim), (_, first_dim)) in other.obs.iter().zip(&self.obs) {
+            if dim != first_dim {
+                return differ(format!("obs/{key}"), *dim, *first_dim);
+            }
+        }
+        if other.action_dim != self.action_dim {
+            return differ("actions".into(), other.action_dim, self.action_dim);
+        }
+        Ok(())
+    }
+}
+
 pub fn run(args: Args) -> Result<()> {
     if args.context.is_empty() || args.context.contains(&0) {
         bail!("--context needs positive context lengths, e.g. 1,3,10,20");
@@ -213,73 +258,14 @@ pub fn run(args: Args) -> Result<()> {
 
     let mut episodes = Vec::new();
     let mut sources = Vec::new();
-    // (file, key) → dim of the first input, to check that every input agrees.
-    let mut dims: Option<(PathBuf, Vec<(String, usize)>, usize)> = None;
+    let mut first_shape: Option<InputShape> = None;
     for (tag, path) in &inputs {
         let file = RobomimicFile::open(path)?;
         let mut eps = read_episodes(&file, tag, &args.obs_keys, args.filter_key.as_deref())?;
-        let first = file
-            .demo_names()
-            .iter()
-            .find(|d| eps.first().is_some_and(|e| &&e.name == d))
-            .cloned();
-        let key_dims = first
-            .map(|d| file.obs_keys(&d))
-            .transpose()?
-            .unwrap_or_default()
-            .into_iter()
-            .filter(|(k, _)| args.obs_keys.contains(k))
-            .collect::<BTreeMap<_, _>>();
-        let key_dims: Vec<(String, usize)> = args
-            .obs_keys
-            .iter()
-            .map(|k| (k.clone(), key_dims[k]))
-            .collect();
-        let action_dim = eps[0].action_dim;
-        for e in &eps {
-            if e.action_dim != action_dim || e.obs_dim != eps[0].obs_dim {
-                return Err(DataError::file(
-                    path,
-                    format!(
-                        "actions are {}-dim here but {action_dim}-dim in `{}`",
-                        e.action_dim, eps[0].name
-                    ),
-                )
-                .demo(&e.name)
-                .key("actions")
-                .into());
-            }
-        }
-        match &dims {
-            None => dims = Some((path.clone(), key_dims.clone(), action_dim)),
-            Some((first_path, first_dims, first_action)) => {
-                for ((key, dim), (_, first_dim)) in key_dims.iter().zip(first_dims) {
-                    if dim != first_dim {
-                        bail!(
-                            DataError::file(
-                                path,
-                                format!(
-                                    "is {dim}-dim here but {first_dim}-dim in {}",
-                                    first_path.display()
-                                )
-                            )
-                            .key(format!("obs/{key}"))
-                        );
-                    }
-                }
-                if action_dim != *first_action {
-                    bail!(
-                        DataError::file(
-                            path,
-                            format!(
-                                "are {action_dim}-dim here but {first_action}-dim in {}",
-                                first_path.display()
-                            )
-                        )
-                        .key("actions")
-                    );
-                }
-            }
+        let shape = InputShape::of(&file, &eps, &args.obs_keys)?;
+        match &first_shape {
+            None => first_shape = Some(shape),
+            Some(first) => first.check_same(&shape)?,
         }
         let env_args: serde_json::Value = serde_json::from_str(file.env_args()).map_err(|e| {
             DataError::file(path, format!("env_args is not JSON: {e}")).key("data.attrs/env_args")
@@ -310,7 +296,7 @@ pub fn run(args: Args) -> Result<()> {
         );
         episodes.append(&mut eps);
     }
-    let (_, obs_keys, _) = dims.expect("at least one input");
+    let obs_keys = first_shape.expect("at least one input").obs;
 
     let steps: usize = episodes.iter().map(Episode::len).sum();
     let total_rows = (steps * (1 + contexts.len())) as u64;

@@ -61,10 +61,10 @@ impl ContextWindow {
             targets[j * a..(j + 1) * a].copy_from_slice(episode.action_at(t));
             pad_mask[j] = false;
         }
-        for j in valid..self.k {
+        for (j, pad) in pad_mask.iter_mut().enumerate().skip(valid) {
             tokens.copy_within((valid - 1) * d..valid * d, j * d);
             targets.copy_within((valid - 1) * a..valid * a, j * a);
-            pad_mask[j] = true;
+            *pad = true;
         }
     }
 }
