@@ -63,10 +63,10 @@ MG_PRESETS = {
         "mg-4": Skill(gain=0.4, noise_std=1.0, target_error=0.035),
     },
     "can": {
-        "mg-1": Skill(gain=1.0, noise_std=0.15, target_error=0.006),
-        "mg-2": Skill(gain=1.0, noise_std=0.25, target_error=0.01),
-        "mg-3": Skill(gain=1.0, noise_std=0.35, target_error=0.012),
-        "mg-4": Skill(gain=0.9, noise_std=0.45, target_error=0.018),
+        "mg-1": Skill(gain=1.0, noise_std=0.25, target_error=0.01),
+        "mg-2": Skill(gain=1.0, noise_std=0.35, target_error=0.012),
+        "mg-3": Skill(gain=0.9, noise_std=0.45, target_error=0.018),
+        "mg-4": Skill(gain=0.9, noise_std=0.55, target_error=0.022),
     },
 }
 MG_HORIZON = 150

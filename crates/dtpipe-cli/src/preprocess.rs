@@ -204,17 +204,31 @@ struct InputShape {
 }
 
 impl InputShape {
-    fn of(file: &RobomimicFile, episodes: &[Episode], obs_keys: &[String]) -> Result<Self, DataError> {
+    fn of(
+        file: &RobomimicFile,
+        episodes: &[Episode],
+        obs_keys: &[String],
+    ) -> Result<Self, DataError> {
         let first = &episodes[0];
         let dims: BTreeMap<String, usize> = file.obs_keys(&first.name)?.into_iter().collect();
         for e in episodes {
             if e.action_dim != first.action_dim {
-                let problem = format!("{}-dim here but {}-dim in `{}`", e.action_dim, first.action_dim, first.name);
-                return Err(DataError::file(file.path(), problem).demo(&e.name).key("actions"));
+                let problem = format!(
+                    "{}-dim here but {}-dim in `{}`",
+                    e.action_dim, first.action_dim, first.name
+                );
+                return Err(DataError::file(file.path(), problem)
+                    .demo(&e.name)
+                    .key("actions"));
             }
             if e.obs_dim != first.obs_dim {
-                let problem = format!("selected obs are {}-dim here but {}-dim in `{}`", e.obs_dim, first.obs_dim, first.name);
-                return Err(DataError::file(file.path(), problem).demo(&e.name).key("obs"));
+                let problem = format!(
+                    "selected obs are {}-dim here but {}-dim in `{}`",
+                    e.obs_dim, first.obs_dim, first.name
+                );
+                return Err(DataError::file(file.path(), problem)
+                    .demo(&e.name)
+                    .key("obs"));
             }
         }
         Ok(Self {
@@ -226,7 +240,10 @@ impl InputShape {
 
     fn check_same(&self, other: &InputShape) -> Result<(), DataError> {
         let differ = |key: String, here: usize, there: usize| {
-            let problem = format!("is {here}-dim here but {there}-dim in {}", self.path.display());
+            let problem = format!(
+                "is {here}-dim here but {there}-dim in {}",
+                self.path.display()
+            );
             Err(DataError::file(&other.path, problem).key(key))
         };
         for ((key, dim), (_, first_dim)) in other.obs.iter().zip(&self.obs) {

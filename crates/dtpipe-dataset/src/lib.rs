@@ -17,6 +17,7 @@ mod build;
 mod hashing;
 pub mod manifest;
 mod output_dir;
+pub mod read;
 mod tables;
 pub mod windows;
 
