@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# The whole test suite: set-up (idempotent), the Rust workspace's tests, then the Python-side tests
+# (pyarrow reads our Parquet, the manifest validates against its schema, robosuite worker checks).
+set -euo pipefail
+repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$repo"
+
+bash scripts/setup.sh
+echo "== cargo test"
+cargo test --workspace --all-targets
+echo "== pytest"
+cargo build --bin dtpipe
+DTPIPE_BIN="$repo/target/debug/dtpipe" MUJOCO_GL=disable .venv/bin/python -m pytest python/tests -q
