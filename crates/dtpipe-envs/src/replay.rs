@@ -1,0 +1,174 @@
+//! One-step replay: the check that a recorded demo is physically consistent.
+//!
+//! For every step t of a demo: `reset_to(s_t)` (the demo's `model_file` at its first step,
+//! `initial_state = s_0` so the OSC nullspace target is the episode's, and the gripper's ramp
+//! value before step t), `step(a_t)`, then compare the resulting state with `s_{t+1}` (qpos and
+//! qvel; the last step has no successor) and the resulting obs with `next_obs[t]`.
+//!
+//! The gripper ramp is computed from the recorded actions as robosuite's Panda gripper does:
+//! `g_0 = 0`, `g_{t+1} = clip(g_t + speed · sign(a_t[6]), -1, 1)` with `speed` from the
+//! worker's `info` (0.2), sent as `[-g, g]` (`[0.0]` at a fresh reset).
+//!
+//! Tolerances: [`STATE_TOLERANCE`] on the max abs state error, [`OBS_TOLERANCE`] on the max abs
+//! obs error. The worker protocol measures ~1e-6 for both (`robot0_joint_acc` ~4e-5, as
+//! accelerations amplify small state differences).
+
+use anyhow::{Context, Result, bail};
+
+use crate::collect::ObsSeries;
+use crate::worker::{ResetTo, Worker};
+
+/// Largest allowed max-abs error between the replayed and the recorded next state (qpos, qvel).
+pub const STATE_TOLERANCE: f64 = 1e-4;
+/// Largest allowed max-abs error between the replayed and the recorded next obs, any key.
+pub const OBS_TOLERANCE: f64 = 1e-2;
+
+/// A recorded demo, as much as the replay needs.
+pub struct ReplayDemo<'a> {
+    pub name: &'a str,
+    pub model_xml: &'a str,
+    pub len: usize,
+    pub state_dim: usize,
+    /// `[T, state_dim]`.
+    pub states: &'a [f64],
+    /// `[T, action_dim]`.
+    pub actions: &'a [f64],
+    pub action_dim: usize,
+    pub next_obs: &'a ObsSeries,
+}
+
+/// Errors of one replayed step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepError {
+    pub step: usize,
+    /// Max abs difference from `s_{t+1}` over qpos and qvel; `None` at the last step.
+    pub state: Option<f64>,
+    /// Max abs difference from `next_obs[t]`, over all keys.
+    pub obs: f64,
+    /// The obs key with the largest difference.
+    pub obs_key: String,
+}
+
+/// The gripper ramp before each step, from the recorded gripper actions.
+pub fn gripper_ramp(actions: &[f64], action_dim: usize, speed: f64) -> Vec<f64> {
+    let mut g = 0.0f64;
+    let mut out = Vec::with_capacity(actions.len() / action_dim.max(1));
+    for a in actions.chunks_exact(action_dim) {
+        out.push(g);
+        let grip = a[action_dim - 1];
+        let sign = if grip > 0.0 {
+            1.0
+        } else if grip < 0.0 {
+            -1.0
+        } else {
+            0.0
+        };
+        g = (g + speed * sign).clamp(-1.0, 1.0);
+    }
+    out
+}
+
+/// Replays `demo` one step at a time on a worker whose env was built from the file's env_args.
+pub fn replay_demo(worker: &mut Worker, demo: &ReplayDemo) -> Result<Vec<StepError>> {
+    if demo.len == 0 {
+        return Ok(Vec::new());
+    }
+    let s0 = &demo.states[..demo.state_dim];
+    // The speed is a property of the gripper model; ask the env, after building the demo's model.
+    let mut errors = Vec::with_capacity(demo.len);
+    let mut ramp: Vec<f64> = Vec::new();
+    for t in 0..demo.len {
+        let state = &demo.states[t * demo.state_dim..(t + 1) * demo.state_dim];
+        let g = ramp.get(t).copied().unwrap_or(0.0);
+        let gripper: Vec<f64> = if t == 0 { vec![0.0] } else { vec![-g, g] };
+        worker
+            .reset_to(&ResetTo {
+                state,
+                model_xml: (t == 0).then_some(demo.model_xml),
+                initial_state: Some(s0),
+                gripper_action: Some(&gripper),
+            })
+            .with_context(|| format!("{}: reset_to step {t}", demo.name))?;
+        if t == 0 {
+            let speed = worker.info()?.gripper_speed;
+            ramp = gripper_ramp(demo.actions, demo.action_dim, speed);
+        }
+        let action = &demo.actions[t * demo.action_dim..(t + 1) * demo.action_dim];
+        let step = worker
+            .step(action)
+            .with_context(|| format!("{}: step {t}", demo.name))?;
+        let state_err = if t + 1 < demo.len {
+            let next = &demo.states[(t + 1) * demo.state_dim..(t + 2) * demo.state_dim];
+            if step.state.len() != next.len() {
+                bail!(
+                    "{}: the env's state has {} values, the file's {}",
+                    demo.name,
+                    step.state.len(),
+                    next.len()
+                );
+            }
+            // Index 0 is the sim time.
+            Some(max_abs(&step.state[1..], &next[1..]))
+        } else {
+            None
+        };
+        let mut obs_err = 0.0f64;
+        let mut obs_key = String::new();
+        for (key, (dim, values)) in demo.next_obs {
+            let recorded = &values[t * dim..(t + 1) * dim];
+            let got = step
+                .obs
+                .get(key)
+                .with_context(|| format!("{}: the env has no obs key `{key}`", demo.name))?;
+            if got.len() != *dim {
+                bail!(
+                    "{}: obs `{key}` has {} values in the env, {dim} in the file",
+                    demo.name,
+                    got.len()
+                );
+            }
+            let e = max_abs(got, recorded);
+            if e > obs_err || obs_key.is_empty() {
+                obs_err = obs_err.max(e);
+                obs_key = key.clone();
+            }
+        }
+        errors.push(StepError {
+            step: t,
+            state: state_err,
+            obs: obs_err,
+            obs_key,
+        });
+    }
+    Ok(errors)
+}
+
+fn max_abs(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gripper_ramp_follows_the_sign_of_the_command() {
+        let actions = [
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.3],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+        ]
+        .concat();
+        let r = gripper_ramp(&actions, 7, 0.2);
+        assert_eq!(r.len(), 4);
+        assert_eq!(r[0], 0.0);
+        assert!((r[1] + 0.2).abs() < 1e-15);
+        assert!(r[2].abs() < 1e-15 && r[3].abs() < 1e-15);
+        let closing = [[0.0; 6].as_slice(), &[1.0]].concat().repeat(8);
+        assert_eq!(*gripper_ramp(&closing, 7, 0.3).last().unwrap(), 1.0);
+    }
+}
