@@ -272,11 +272,20 @@ pub fn run(args: Args) -> Result<()> {
     contexts.sort_unstable();
     contexts.dedup();
     let inputs = resolve_tags(&args.inputs)?;
+    let started = std::time::Instant::now();
 
     let mut episodes = Vec::new();
     let mut sources = Vec::new();
     let mut first_shape: Option<InputShape> = None;
-    for (tag, path) in &inputs {
+    // Hash the inputs on other threads while HDF5 (which takes a global lock) reads them.
+    let hashes: Vec<_> = inputs
+        .iter()
+        .map(|(_, path)| {
+            let path = path.clone();
+            std::thread::spawn(move || dtpipe_dataset::sha256_file(&path))
+        })
+        .collect();
+    for ((tag, path), hash) in inputs.iter().zip(hashes) {
         let file = RobomimicFile::open(path)?;
         let mut eps = read_episodes(&file, tag, &args.obs_keys, args.filter_key.as_deref())?;
         let shape = InputShape::of(&file, &eps, &args.obs_keys)?;
@@ -296,7 +305,9 @@ pub fn run(args: Args) -> Result<()> {
                 .file_name()
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_default(),
-            sha256: dtpipe_dataset::sha256_file(path)
+            sha256: hash
+                .join()
+                .expect("hashing thread")
                 .with_context(|| format!("cannot hash {}", path.display()))?,
             bytes,
             env_args,
@@ -316,6 +327,12 @@ pub fn run(args: Args) -> Result<()> {
     let obs_keys = first_shape.expect("at least one input").obs;
 
     let steps: usize = episodes.iter().map(Episode::len).sum();
+    tracing::info!(
+        "read {} episodes, {steps} steps in {:.2} s",
+        episodes.len(),
+        started.elapsed().as_secs_f64()
+    );
+    let started = std::time::Instant::now();
     let total_rows = (steps * (1 + contexts.len())) as u64;
     let bar = ProgressBar::new(total_rows).with_style(
         ProgressStyle::with_template(
@@ -335,6 +352,10 @@ pub fn run(args: Args) -> Result<()> {
         bar.inc(rows)
     })?;
     bar.finish_and_clear();
+    tracing::info!(
+        "wrote {total_rows} rows in {:.2} s",
+        started.elapsed().as_secs_f64()
+    );
     let dest = out.commit()?;
     println!(
         "{}: {} episodes ({} successful), {} steps, windows for K = {:?}; return p95 = {:.1}",

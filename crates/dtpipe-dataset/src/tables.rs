@@ -13,7 +13,7 @@ use arrow::array::{
 use arrow::datatypes::{DataType, Field, FieldRef, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, Encoding, ZstdLevel};
-use parquet::file::properties::WriterProperties;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
 
 use crate::hashing::HashingWriter;
@@ -75,15 +75,18 @@ fn writer_properties(float_lists: &[&str], float_scalars: &[&str]) -> WriterProp
         ))
         .set_max_row_group_row_count(Some(ROW_GROUP_ROWS))
         .set_created_by(concat!("dtpipe ", env!("CARGO_PKG_VERSION")).to_owned());
-    let leaf_paths = float_lists
+    let list_paths: Vec<ColumnPath> = float_lists
         .iter()
         .map(|c| ColumnPath::new(vec![c.to_string(), "list".into(), "item".into()]))
-        .chain(
-            float_scalars
-                .iter()
-                .map(|c| ColumnPath::new(vec![c.to_string()])),
-        );
-    for path in leaf_paths {
+        .collect();
+    // Min/max of a flattened token vector means nothing to a reader and costs a pass over it.
+    for path in &list_paths {
+        props = props.set_column_statistics_enabled(path.clone(), EnabledStatistics::None);
+    }
+    let scalar_paths = float_scalars
+        .iter()
+        .map(|c| ColumnPath::new(vec![c.to_string()]));
+    for path in list_paths.into_iter().chain(scalar_paths) {
         props = props
             .set_column_dictionary_enabled(path.clone(), false)
             .set_column_encoding(path, Encoding::BYTE_STREAM_SPLIT);

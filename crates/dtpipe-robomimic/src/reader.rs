@@ -3,7 +3,9 @@ use std::path::{Path, PathBuf};
 
 use hdf5::types::{FixedAscii, FixedUnicode, TypeDescriptor, VarLenAscii, VarLenUnicode};
 
-use crate::DataError;
+use ndarray::{Array1, Array2};
+
+use crate::{DataError, DemoRecord};
 
 /// Actions may exceed [-1, 1] by this much (float64 → float32 rounding, writers that clip late).
 const ACTION_TOLERANCE: f32 = 1e-5;
@@ -232,6 +234,84 @@ impl RobomimicFile {
         })
     }
 
+    /// Reads one demo in full and at full precision (f64), as the writer's [`DemoRecord`]: every
+    /// `obs/` and `next_obs/` key, `states` and the `model_file` attribute. For tools that need
+    /// more than [`read_demo`](Self::read_demo) gives, such as a physical replay.
+    pub fn read_record(&self, demo: &str) -> Result<DemoRecord, DataError> {
+        let group = self.group(demo)?;
+        let len = self.demo_len(demo)?;
+        let matrix = |g: &hdf5::Group, key: &str, path: &str| -> Result<Array2<f64>, DataError> {
+            let ds = g
+                .dataset(key)
+                .map_err(|_| self.err(demo, path, "missing dataset"))?;
+            let values = ds
+                .read_2d::<f64>()
+                .map_err(|e| self.err(demo, path, format!("unreadable as [steps, dim]: {e}")))?;
+            if values.nrows() != len {
+                return Err(self.err(
+                    demo,
+                    path,
+                    format!("has {} steps but `actions` has {len}", values.nrows()),
+                ));
+            }
+            Ok(values)
+        };
+        let vector = |key: &str| -> Result<Vec<f64>, DataError> {
+            let ds = group
+                .dataset(key)
+                .map_err(|_| self.err(demo, key, "missing dataset"))?;
+            let values = ds
+                .read_raw::<f64>()
+                .map_err(|e| self.err(demo, key, format!("unreadable: {e}")))?;
+            if values.len() != len {
+                return Err(self.err(
+                    demo,
+                    key,
+                    format!("has {} values, expected {len}", values.len()),
+                ));
+            }
+            Ok(values)
+        };
+        let model_file = group
+            .attr("model_file")
+            .map_err(|_| self.err(demo, "attrs/model_file", "missing attribute"))
+            .and_then(|a| {
+                read_string(&a).map_err(|e| self.err(demo, "attrs/model_file", e.to_string()))
+            })?;
+        let series = |sub: &str| -> Result<Vec<(String, Array2<f64>)>, DataError> {
+            let g = group
+                .group(sub)
+                .map_err(|_| self.err(demo, sub, "missing group"))?;
+            let mut keys = g
+                .member_names()
+                .map_err(|e| self.err(demo, sub, e.to_string()))?;
+            keys.sort();
+            keys.into_iter()
+                .map(|k| {
+                    let path = format!("{sub}/{k}");
+                    Ok((k.clone(), matrix(&g, &k, &path)?))
+                })
+                .collect()
+        };
+        let obs = series("obs")?;
+        let next_obs = series("next_obs")?;
+        Ok(DemoRecord {
+            name: demo.to_owned(),
+            model_file,
+            actions: matrix(&group, "actions", "actions")?,
+            rewards: Array1::from(vector("rewards")?),
+            dones: Array1::from(
+                vector("dones")?
+                    .into_iter()
+                    .map(|d| d as i64)
+                    .collect::<Vec<_>>(),
+            ),
+            states: matrix(&group, "states", "states")?,
+            obs,
+            next_obs,
+        })
+    }
+
     /// Reads a finite `[T, d]` dataset as f32; `expect_len` checks T.
     fn read_matrix(
         &self,
@@ -264,9 +344,7 @@ impl RobomimicFile {
                 format!("has {len} steps but `actions` has {expected}"),
             ));
         }
-        let values = ds
-            .read_raw::<f32>()
-            .map_err(|e| self.err(demo, key, format!("unreadable: {e}")))?;
+        let values = read_f32(&ds).map_err(|e| self.err(demo, key, format!("unreadable: {e}")))?;
         check_finite(&values, dim).map_err(|p| self.err(demo, key, p))?;
         Ok((values, len, dim))
     }
@@ -291,12 +369,44 @@ impl RobomimicFile {
                 format!("has shape {shape:?}, expected [{len}] to match `actions`"),
             ));
         }
-        let values = ds
-            .read_raw::<f32>()
-            .map_err(|e| self.err(demo, key, format!("unreadable: {e}")))?;
+        let values = read_f32(&ds).map_err(|e| self.err(demo, key, format!("unreadable: {e}")))?;
         check_finite(&values, 1).map_err(|p| self.err(demo, key, p))?;
         Ok(values)
     }
+}
+
+/// Reads any numeric dataset as f32. Reads in the file's own type and converts here: HDF5's
+/// conversion path sets up a 1 MB conversion buffer per read, which dominated reading many demos.
+fn read_f32(ds: &hdf5::Dataset) -> hdf5::Result<Vec<f32>> {
+    use hdf5::types::{FloatSize, IntSize};
+    Ok(match ds.dtype()?.to_descriptor()? {
+        TypeDescriptor::Float(FloatSize::U4) => ds.read_raw::<f32>()?,
+        TypeDescriptor::Float(FloatSize::U8) => ds
+            .read_raw::<f64>()?
+            .into_iter()
+            .map(|x| x as f32)
+            .collect(),
+        TypeDescriptor::Integer(IntSize::U8) => ds
+            .read_raw::<i64>()?
+            .into_iter()
+            .map(|x| x as f32)
+            .collect(),
+        TypeDescriptor::Integer(IntSize::U4) => ds
+            .read_raw::<i32>()?
+            .into_iter()
+            .map(|x| x as f32)
+            .collect(),
+        TypeDescriptor::Unsigned(IntSize::U1) | TypeDescriptor::Boolean => {
+            ds.read_raw::<u8>()?.into_iter().map(f32::from).collect()
+        }
+        TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) | TypeDescriptor::Float(_) => {
+            ds.read_raw::<f64>()?
+                .into_iter()
+                .map(|x| x as f32)
+                .collect()
+        }
+        other => return Err(format!("expected numbers, found {other}").into()),
+    })
 }
 
 fn check_finite(values: &[f32], dim: usize) -> Result<(), String> {
