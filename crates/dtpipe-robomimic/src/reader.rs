@@ -399,7 +399,7 @@ fn read_f32(ds: &hdf5::Dataset) -> hdf5::Result<Vec<f32>> {
         TypeDescriptor::Unsigned(IntSize::U1) | TypeDescriptor::Boolean => {
             ds.read_raw::<u8>()?.into_iter().map(f32::from).collect()
         }
-        TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) | TypeDescriptor::Float(_) => ds
+        TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => ds
             .read_raw::<f64>()?
             .into_iter()
             .map(|x| x as f32)
