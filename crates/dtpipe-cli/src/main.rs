@@ -1,6 +1,7 @@
 //! `dtpipe`: the command line over dtpipe's stage crates. Each subcommand parses its flags and
 //! calls into a library crate; no pipeline logic lives here.
 
+mod collect;
 mod inspect;
 mod preprocess;
 mod synth;
@@ -29,6 +30,9 @@ enum Command {
     /// Write a small robomimic-layout file from dtpipe's toy kinematic world (no simulator):
     /// for tests and quick demos, not for training real policies.
     Synth(synth::Args),
+    /// Scripted robosuite demonstrations in robomimic's HDF5 layout (ph / mh / mg tiers), or
+    /// with --replay, the one-step physical replay check of such a file.
+    Collect(collect::Args),
 }
 
 fn main() -> ExitCode {
@@ -45,6 +49,7 @@ fn main() -> ExitCode {
         Command::Preprocess(args) => preprocess::run(args),
         Command::Inspect(args) => inspect::run(args),
         Command::Synth(args) => synth::run(args),
+        Command::Collect(args) => collect::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

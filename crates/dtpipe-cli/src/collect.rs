@@ -1,0 +1,357 @@
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail, ensure};
+use clap::ValueEnum;
+use dtpipe_envs::collect::{self, Episode, ObsSeries, Tier};
+use dtpipe_envs::controllers::Task;
+use dtpipe_envs::replay::{self, OBS_TOLERANCE, ReplayDemo, STATE_TOLERANCE, StepError};
+use dtpipe_envs::{EnvSetup, PoolConfig, WorkerConfig, WorkerPool};
+use dtpipe_robomimic::{DemoRecord, RobomimicFile, RobomimicWriter};
+use indicatif::{ProgressBar, ProgressStyle};
+use ndarray::{Array1, Array2};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Task: lift (robosuite Lift) or can (PickPlaceCan).
+    #[arg(long, value_enum, required_unless_present = "replay")]
+    task: Option<TaskArg>,
+    /// Quality tier: ph (one proficient operator, all succeed), mh (six operators at three
+    /// skill levels, with robomimic's operator masks), mg (150-step machine rollouts, mostly
+    /// failures).
+    #[arg(long, value_enum, required_unless_present_any = ["replay", "preset"], conflicts_with = "preset")]
+    tier: Option<TierArg>,
+    /// Number of demos (default: robomimic's size for the tier: ph 200, mh 300, mg 1500 for
+    /// lift / 3900 for can).
+    #[arg(long, conflicts_with = "preset")]
+    episodes: Option<usize>,
+    /// Output HDF5 file (written to `<output>.partial`, renamed when complete).
+    #[arg(long, required_unless_present_any = ["replay", "preset"], conflicts_with = "preset")]
+    output: Option<PathBuf>,
+    /// `paper`: ph.hdf5, mh.hdf5 and mg.hdf5 at robomimic's sizes into --output-dir.
+    #[arg(long, value_enum, requires = "output_dir")]
+    preset: Option<PresetArg>,
+    /// Directory for --preset's files.
+    #[arg(long, requires = "preset")]
+    output_dir: Option<PathBuf>,
+    /// Env worker processes run in parallel (each ~750 MB; more than the cores add nothing).
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    /// Seed of the collection; every episode's env seed is derived from it and lies below 2^31
+    /// (evaluation uses seeds from 2^31 up).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Steps per episode: exactly this many for mg (default 150); for ph/mh the step budget of
+    /// one attempt (default 400 lift, 800 can; demos end 5 steps after the first success).
+    #[arg(long)]
+    horizon: Option<usize>,
+    /// Replace existing output files.
+    #[arg(long)]
+    overwrite: bool,
+    /// Python with dtpipe_sim and robosuite (default: $DTPIPE_PYTHON, else the set-up's .venv).
+    #[arg(long)]
+    python: Option<PathBuf>,
+    /// Seconds to wait for any one worker answer before the worker counts as hung.
+    #[arg(long, default_value_t = 60.0)]
+    timeout: f64,
+    /// Instead of collecting: replay FILE one step at a time and check every step reproduces
+    /// the recorded next state (max abs error ≤ 1e-4) and next obs (≤ 1e-2).
+    #[arg(long, conflicts_with_all = ["task", "tier", "episodes", "output", "preset", "output_dir", "horizon", "overwrite"])]
+    replay: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum TaskArg {
+    Lift,
+    Can,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum TierArg {
+    Ph,
+    Mh,
+    Mg,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum PresetArg {
+    Paper,
+}
+
+/// Retries allowed per episode after a worker fault.
+const MAX_RETRIES: usize = 3;
+
+pub fn run(args: Args) -> Result<()> {
+    ensure!(args.workers >= 1, "--workers must be at least 1");
+    ensure!(
+        args.timeout.is_finite() && args.timeout > 0.0,
+        "--timeout must be a positive number of seconds"
+    );
+    let python = dtpipe_envs::find_python(args.python.as_deref())?;
+    let worker = WorkerConfig {
+        timeout: Duration::from_secs_f64(args.timeout),
+        ..WorkerConfig::new(python)
+    };
+    if let Some(file) = &args.replay {
+        return replay_file(file, worker, args.workers);
+    }
+    let task = match args.task.expect("clap requires --task") {
+        TaskArg::Lift => Task::Lift,
+        TaskArg::Can => Task::Can,
+    };
+    let jobs: Vec<(Tier, usize, PathBuf)> = match (args.preset, &args.output_dir) {
+        (Some(PresetArg::Paper), Some(dir)) => {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("cannot create {}", dir.display()))?;
+            [Tier::Ph, Tier::Mh, Tier::Mg]
+                .into_iter()
+                .map(|t| {
+                    (
+                        t,
+                        t.paper_episodes(task),
+                        dir.join(format!("{}.hdf5", t.name())),
+                    )
+                })
+                .collect()
+        }
+        _ => {
+            let tier = match args.tier.expect("clap requires --tier") {
+                TierArg::Ph => Tier::Ph,
+                TierArg::Mh => Tier::Mh,
+                TierArg::Mg => Tier::Mg,
+            };
+            let n = args.episodes.unwrap_or(tier.paper_episodes(task));
+            vec![(
+                tier,
+                n,
+                args.output.clone().expect("clap requires --output"),
+            )]
+        }
+    };
+    for (_, n, path) in &jobs {
+        ensure!(*n >= 1, "--episodes must be at least 1");
+        if path.exists() && !args.overwrite {
+            bail!(
+                "{} already exists (pass --overwrite to replace it)",
+                path.display()
+            );
+        }
+    }
+    let pool = WorkerPool::start(PoolConfig {
+        workers: args.workers,
+        worker,
+        setup: EnvSetup::Task(task.name().into()),
+        max_retries: MAX_RETRIES,
+    })?;
+    for (tier, n, path) in &jobs {
+        collect_file(&pool, task, *tier, *n, path, &args)?;
+    }
+    pool.close();
+    Ok(())
+}
+
+fn progress(n: usize, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(n as u64);
+    bar.set_style(
+        ProgressStyle::with_template(&format!(
+            "{{elapsed_precise}} [{{bar:30}}] {{pos}}/{{len}} {what} {{msg}}"
+        ))
+        .expect("a valid template"),
+    );
+    bar
+}
+
+fn collect_file(
+    pool: &WorkerPool,
+    task: Task,
+    tier: Tier,
+    n: usize,
+    path: &Path,
+    args: &Args,
+) -> Result<()> {
+    let specs = collect::plan(task, tier, n, args.horizon)?;
+    let mut writer = RobomimicWriter::create(path, args.overwrite)?;
+    let env_args = pool.env().env_args.to_pretty_string();
+    let retries_before = pool.stats().retries;
+    let start = Instant::now();
+    let bar = progress(n, &format!("{} {} episodes", task.name(), tier.name()));
+    let (mut steps, mut successes, mut discarded) = (0usize, 0usize, 0usize);
+    pool.run(
+        n,
+        |w, at| collect::run_episode(w, &specs[at.job], args.seed, at.job),
+        |job, ep| {
+            steps += ep.len;
+            successes += usize::from(ep.success());
+            discarded += ep.discarded;
+            writer.write_demo(&record(format!("demo_{job}"), ep)?)?;
+            bar.inc(1);
+            bar.set_message(format!(
+                "successes {successes}, {:.0} steps/s",
+                steps as f64 / start.elapsed().as_secs_f64()
+            ));
+            Ok(())
+        },
+    )
+    .with_context(|| format!("collecting {}", path.display()))?;
+    bar.finish_and_clear();
+    let masks = collect::masks(&specs, args.seed);
+    let path = writer.finish(&env_args, &masks)?;
+    let secs = start.elapsed().as_secs_f64();
+    println!(
+        "wrote {}: {n} {} {} demos, {successes} successful, {steps} steps in {secs:.1} s \
+         ({:.0} steps/s with {} workers); {discarded} failed attempts discarded, {} episodes \
+         re-run after worker faults",
+        path.display(),
+        task.name(),
+        tier.name(),
+        steps as f64 / secs,
+        pool.workers(),
+        pool.stats().retries - retries_before,
+    );
+    Ok(())
+}
+
+fn series(s: ObsSeries, len: usize) -> Result<Vec<(String, Array2<f64>)>> {
+    s.into_iter()
+        .map(|(key, (dim, values))| {
+            let a = Array2::from_shape_vec((len, dim), values)
+                .with_context(|| format!("obs `{key}` has a ragged shape"))?;
+            Ok((key, a))
+        })
+        .collect()
+}
+
+fn record(name: String, ep: Episode) -> Result<DemoRecord> {
+    let len = ep.len;
+    Ok(DemoRecord {
+        name,
+        model_file: ep.model_xml,
+        actions: Array2::from_shape_vec((len, ep.actions.len() / len.max(1)), ep.actions)?,
+        rewards: Array1::from(ep.rewards),
+        dones: Array1::from(ep.dones),
+        states: Array2::from_shape_vec((len, ep.state_dim), ep.states)?,
+        obs: series(ep.obs, len)?,
+        next_obs: series(ep.next_obs, len)?,
+    })
+}
+
+fn replay_file(path: &Path, worker: WorkerConfig, workers: usize) -> Result<()> {
+    let file = RobomimicFile::open(path)?;
+    let env_args: serde_json::Value = serde_json::from_str(file.env_args())
+        .with_context(|| format!("{}: `env_args` is not JSON", path.display()))?;
+    let demos = file.demo_names().to_vec();
+    ensure!(!demos.is_empty(), "{}: no demos", path.display());
+    // HDF5 reads are serialised (the library is not thread-safe); the replay steps run in parallel.
+    let file = Mutex::new(file);
+    let pool = WorkerPool::start(PoolConfig {
+        workers: workers.min(demos.len()),
+        worker,
+        setup: EnvSetup::EnvArgs(env_args),
+        max_retries: MAX_RETRIES,
+    })?;
+    let bar = progress(demos.len(), "demos replayed");
+    let mut all: Vec<(usize, StepError)> = Vec::new();
+    pool.run(
+        demos.len(),
+        |w, at| {
+            let rec = file
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .read_record(&demos[at.job])?;
+            let next_obs: ObsSeries = rec
+                .next_obs
+                .iter()
+                .map(|(k, a)| (k.clone(), (a.ncols(), a.iter().copied().collect())))
+                .collect();
+            let states: Vec<f64> = rec.states.iter().copied().collect();
+            let actions: Vec<f64> = rec.actions.iter().copied().collect();
+            replay::replay_demo(
+                w,
+                &ReplayDemo {
+                    name: &rec.name,
+                    model_xml: &rec.model_file,
+                    len: rec.actions.nrows(),
+                    state_dim: rec.states.ncols(),
+                    states: &states,
+                    actions: &actions,
+                    action_dim: rec.actions.ncols(),
+                    next_obs: &next_obs,
+                },
+            )
+        },
+        |job, errors| {
+            all.extend(errors.into_iter().map(|e| (job, e)));
+            bar.inc(1);
+            Ok(())
+        },
+    )
+    .with_context(|| format!("replaying {}", path.display()))?;
+    bar.finish_and_clear();
+    pool.close();
+    report_replay(path, &demos, &all)
+}
+
+fn percentiles(mut values: Vec<f64>) -> String {
+    if values.is_empty() {
+        return "-".into();
+    }
+    values.sort_by(f64::total_cmp);
+    let at = |p: f64| values[((values.len() - 1) as f64 * p).round() as usize];
+    format!(
+        "p50 {:.2e}  p90 {:.2e}  p99 {:.2e}  max {:.2e}",
+        at(0.5),
+        at(0.9),
+        at(0.99),
+        at(1.0)
+    )
+}
+
+fn report_replay(path: &Path, demos: &[String], all: &[(usize, StepError)]) -> Result<()> {
+    let state: Vec<f64> = all.iter().filter_map(|(_, e)| e.state).collect();
+    let obs: Vec<f64> = all.iter().map(|(_, e)| e.obs).collect();
+    println!(
+        "replayed {}: {} demos, {} steps, one step at a time",
+        path.display(),
+        demos.len(),
+        all.len()
+    );
+    println!(
+        "  next state (qpos, qvel) max abs error: {}  (tolerance {STATE_TOLERANCE:e})",
+        percentiles(state)
+    );
+    println!(
+        "  next obs max abs error:                {}  (tolerance {OBS_TOLERANCE:e})",
+        percentiles(obs)
+    );
+    let mut worst_key: BTreeMap<&str, f64> = BTreeMap::new();
+    for (_, e) in all {
+        let w = worst_key.entry(&e.obs_key).or_insert(0.0);
+        *w = w.max(e.obs);
+    }
+    let bad: Vec<&(usize, StepError)> = all
+        .iter()
+        .filter(|(_, e)| e.state.is_some_and(|s| s > STATE_TOLERANCE) || e.obs > OBS_TOLERANCE)
+        .collect();
+    if bad.is_empty() {
+        println!("  every step within tolerance");
+        return Ok(());
+    }
+    for (job, e) in bad.iter().take(10) {
+        println!(
+            "  over tolerance: {} step {}: state {}, obs {:.3e} (`{}`)",
+            demos[*job],
+            e.step,
+            e.state.map_or("-".into(), |s| format!("{s:.3e}")),
+            e.obs,
+            e.obs_key
+        );
+    }
+    bail!(
+        "{}: {} of {} steps do not replay within tolerance",
+        path.display(),
+        bad.len(),
+        all.len()
+    )
+}

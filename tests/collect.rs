@@ -1,0 +1,271 @@
+//! `dtpipe collect` end to end against the real robosuite worker (needs the set-up's venv):
+//! scripted demos written in robomimic's layout, read back, preprocessed and replayed.
+
+mod common;
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use common::{dtpipe, dtpipe_err, dtpipe_ok, s};
+use dtpipe_robomimic::RobomimicFile;
+
+/// Each collect starts simulator processes (~750 MB, seconds each): one test at a time.
+static SIM: Mutex<()> = Mutex::new(());
+
+fn require_venv() {
+    let venv = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
+    assert!(
+        venv.is_file(),
+        "these tests need the simulator venv at {}: run `bash scripts/setup.sh` first",
+        venv.display()
+    );
+}
+
+fn keys(file: &RobomimicFile, demo: &str) -> Vec<String> {
+    file.obs_keys(demo)
+        .unwrap()
+        .into_iter()
+        .map(|(k, _)| k)
+        .collect()
+}
+
+fn set(file: &RobomimicFile, mask: &str) -> BTreeSet<String> {
+    file.masks()[mask].iter().cloned().collect()
+}
+
+/// Negates one recorded action, so the step no longer reproduces the recorded next state.
+fn tamper(path: &Path, demo: &str, step: usize) {
+    let file = hdf5::File::open_rw(path).unwrap();
+    let ds = file.dataset(&format!("data/{demo}/actions")).unwrap();
+    let mut actions = ds.read_2d::<f64>().unwrap();
+    for d in 0..3 {
+        actions[[step, d]] = if actions[[step, d]] > 0.0 { -1.0 } else { 1.0 };
+    }
+    ds.write(&actions).unwrap();
+}
+
+#[test]
+fn ph_lift_collects_reads_preprocesses_and_replays() {
+    require_venv();
+    let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("lift_ph.hdf5");
+    let args = [
+        "collect",
+        "--task",
+        "lift",
+        "--tier",
+        "ph",
+        "--episodes",
+        "3",
+        "--horizon",
+        "100",
+        "--workers",
+        "2",
+        "--seed",
+        "5",
+        "--output",
+        s(&out),
+    ];
+    let stdout = dtpipe_ok(&args);
+    assert!(stdout.contains("3 lift ph demos, 3 successful"), "{stdout}");
+    assert!(!dir.path().join("lift_ph.hdf5.partial").exists());
+
+    let file = RobomimicFile::open(&out).unwrap();
+    assert_eq!(file.demo_names(), ["demo_0", "demo_1", "demo_2"]);
+    let env_args: serde_json::Value = serde_json::from_str(file.env_args()).unwrap();
+    assert_eq!(env_args["env_name"], "Lift");
+    assert_eq!(env_args["type"], 1);
+    let kwargs = &env_args["env_kwargs"];
+    assert_eq!(kwargs["control_freq"], 20);
+    assert_eq!(kwargs["ignore_done"], true);
+    assert_eq!(
+        kwargs["controller_configs"]["body_parts"]["right"]["type"],
+        "OSC_POSE"
+    );
+    let mut total = 0;
+    for demo in file.demo_names() {
+        let k = keys(&file, demo);
+        assert!(k.contains(&"object".to_owned()) && k.contains(&"robot0_joint_pos_cos".to_owned()));
+        assert!(!k.iter().any(|k| k.contains("proprio")));
+        let arrays = file.read_demo(demo, &k).unwrap();
+        let rec = file.read_record(demo).unwrap();
+        total += arrays.len;
+        // Success, then SUCCESS_TAIL more steps; dones: success steps and the last.
+        let first = arrays
+            .rewards
+            .iter()
+            .position(|&r| r >= 1.0)
+            .expect("a ph demo succeeds");
+        assert_eq!(arrays.len, first + 6, "{demo}");
+        assert!(arrays.dones[first] && *arrays.dones.last().unwrap());
+        assert!(arrays.dones[..first].iter().all(|d| !d));
+        assert!(arrays.rewards.iter().all(|&r| r == 0.0 || r == 1.0));
+        assert_eq!(rec.states.dim(), (arrays.len, 32));
+        assert!(rec.model_file.starts_with("<mujoco") && rec.model_file.len() > 20_000);
+        // next_obs[t] is obs[t + 1].
+        for (key, obs) in &rec.obs {
+            let next = &rec.next_obs.iter().find(|(k, _)| k == key).unwrap().1;
+            assert_eq!(obs.row(1), next.row(0), "{demo} {key}");
+        }
+    }
+    assert_eq!(file.total(), Some(total as u64));
+    // Seeds differ per demo: each start (and Lift's cube size, so the model) differs.
+    let x0 = file.read_record("demo_0").unwrap();
+    let x1 = file.read_record("demo_1").unwrap();
+    assert_ne!(x0.states.row(0), x1.states.row(0));
+    assert_eq!(
+        &set(&file, "train") | &set(&file, "valid"),
+        file.demo_names().iter().cloned().collect()
+    );
+    assert_eq!(set(&file, "valid").len(), 1);
+
+    // The preprocess reader takes it.
+    let ds = dir.path().join("ds");
+    let stdout = dtpipe_ok(&[
+        "preprocess",
+        "--input",
+        s(&out),
+        "--output",
+        s(&ds),
+        "--context",
+        "1,3",
+    ]);
+    assert!(stdout.contains("3 episodes (3 successful)"), "{stdout}");
+
+    // Same seed, same demos.
+    let again = dir.path().join("again.hdf5");
+    let mut args2 = args.to_vec();
+    *args2.last_mut().unwrap() = s(&again);
+    args2[10] = "1"; // one worker: the result does not depend on who ran what
+    dtpipe_ok(&args2);
+    let other = RobomimicFile::open(&again).unwrap();
+    for demo in file.demo_names() {
+        assert_eq!(
+            file.read_record(demo).unwrap().actions,
+            other.read_record(demo).unwrap().actions
+        );
+    }
+    drop(other);
+    // An existing output is refused.
+    assert!(dtpipe_err(&args).contains("--overwrite"));
+
+    // The replay reproduces every step...
+    let stdout = dtpipe_ok(&["collect", "--replay", s(&out)]);
+    assert!(stdout.contains("every step within tolerance"), "{stdout}");
+    assert!(stdout.contains(&format!("{total} steps")), "{stdout}");
+    // ...and catches a step whose action does not produce the recorded next state.
+    tamper(&again, "demo_1", 10);
+    let err = dtpipe(&["collect", "--replay", s(&again)]);
+    assert!(!err.status.success());
+    let text = String::from_utf8_lossy(&err.stdout);
+    assert!(text.contains("over tolerance: demo_1 step 10"), "{text}");
+    assert!(String::from_utf8_lossy(&err.stderr).contains("do not replay within tolerance"));
+}
+
+#[test]
+fn mh_masks_and_mg_fixed_length_rollouts() {
+    require_venv();
+    let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let mh = dir.path().join("mh.hdf5");
+    dtpipe_ok(&[
+        "collect",
+        "--task",
+        "lift",
+        "--tier",
+        "mh",
+        "--episodes",
+        "6",
+        "--workers",
+        "2",
+        "--output",
+        s(&mh),
+    ]);
+    let file = RobomimicFile::open(&mh).unwrap();
+    let all: BTreeSet<String> = file.demo_names().iter().cloned().collect();
+    assert_eq!(all.len(), 6);
+    let (b, o, w) = (
+        set(&file, "better"),
+        set(&file, "okay"),
+        set(&file, "worse"),
+    );
+    assert_eq!(&(&b | &o) | &w, all);
+    assert!(b.is_disjoint(&o) && o.is_disjoint(&w) && b.is_disjoint(&w));
+    for (level, demos) in [("better", &b), ("okay", &o), ("worse", &w)] {
+        let one = set(&file, &format!("{level}_operator_1"));
+        let two = set(&file, &format!("{level}_operator_2"));
+        assert!(one.is_disjoint(&two) && !one.is_empty() && !two.is_empty());
+        assert_eq!(&(&one | &two), demos);
+    }
+    assert_eq!(set(&file, "okay_better"), &o | &b);
+    assert_eq!(set(&file, "worse_okay"), &w | &o);
+    assert_eq!(set(&file, "worse_better"), &w | &b);
+    assert_eq!(&set(&file, "train") | &set(&file, "valid"), all);
+    assert!(set(&file, "train").is_disjoint(&set(&file, "valid")));
+    for demo in file.demo_names() {
+        let a = file.read_demo(demo, &keys(&file, demo)).unwrap();
+        assert!(a.rewards.contains(&1.0), "every mh demo succeeds");
+    }
+
+    let mg = dir.path().join("mg.hdf5");
+    dtpipe_ok(&[
+        "collect",
+        "--task",
+        "lift",
+        "--tier",
+        "mg",
+        "--episodes",
+        "2",
+        "--horizon",
+        "25",
+        "--workers",
+        "1",
+        "--output",
+        s(&mg),
+    ]);
+    let file = RobomimicFile::open(&mg).unwrap();
+    for demo in file.demo_names() {
+        let a = file.read_demo(demo, &keys(&file, demo)).unwrap();
+        assert_eq!(a.len, 25, "mg rollouts have exactly the horizon");
+        assert!(*a.dones.last().unwrap());
+    }
+    assert_eq!(file.masks().keys().collect::<Vec<_>>(), ["train", "valid"]);
+}
+
+#[test]
+fn a_missing_python_is_a_clear_error() {
+    let err = dtpipe_err(&[
+        "collect",
+        "--task",
+        "lift",
+        "--tier",
+        "ph",
+        "--episodes",
+        "1",
+        "--output",
+        "/nonexistent/x.hdf5",
+        "--python",
+        "/nonexistent/bin/python",
+    ]);
+    assert!(err.contains("scripts/setup.sh"), "{err}");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_dtpipe"))
+        .args([
+            "collect",
+            "--task",
+            "lift",
+            "--tier",
+            "ph",
+            "--output",
+            "/nonexistent/x.hdf5",
+        ])
+        .env("DTPIPE_PYTHON", "/nonexistent/python3")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("DTPIPE_PYTHON") && err.contains("scripts/setup.sh"),
+        "{err}"
+    );
+}
