@@ -57,7 +57,7 @@ pub struct Args {
     #[arg(long, default_value_t = 60.0)]
     timeout: f64,
     /// Instead of collecting: replay FILE one step at a time and check every step reproduces
-    /// the recorded next state (max abs error ≤ 1e-4) and next obs (≤ 1e-2).
+    /// the recorded next state (max abs error ≤ 1e-3) and next obs (≤ 1e-2).
     #[arg(long, conflicts_with_all = ["task", "tier", "episodes", "output", "preset", "output_dir", "horizon", "overwrite"])]
     replay: Option<PathBuf>,
 }

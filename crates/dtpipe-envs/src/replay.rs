@@ -10,8 +10,12 @@
 //! worker's `info` (0.2), sent as `[-g, g]` (`[0.0]` at a fresh reset).
 //!
 //! Tolerances: [`STATE_TOLERANCE`] on the max abs state error, [`OBS_TOLERANCE`] on the max abs
-//! obs error. The worker protocol measures ~1e-6 for both (`robot0_joint_acc` ~4e-5, as
-//! accelerations amplify small state differences).
+//! obs error. Most steps replay to ~1e-7–1e-6 (`robot0_joint_acc` to ~4e-5, as accelerations
+//! amplify small state differences), but a contact-rich step can reach ~1e-4 (1.3e-4 measured
+//! at a Can grasp), presumably because MuJoCo's solver warm-start is not part of the flattened
+//! state robomimic stores. The state tolerance, 1e-3, sits above that and below the replay
+//! faults it must catch: a wrong nullspace target (no `initial_state`, ~5e-3 per the worker
+//! protocol), a wrong gripper ramp (~0.1), a changed action.
 
 use anyhow::{Context, Result, bail};
 
@@ -19,7 +23,7 @@ use crate::collect::ObsSeries;
 use crate::worker::{ResetTo, Worker};
 
 /// Largest allowed max-abs error between the replayed and the recorded next state (qpos, qvel).
-pub const STATE_TOLERANCE: f64 = 1e-4;
+pub const STATE_TOLERANCE: f64 = 1e-3;
 /// Largest allowed max-abs error between the replayed and the recorded next obs, any key.
 pub const OBS_TOLERANCE: f64 = 1e-2;
 
