@@ -9,6 +9,8 @@ use dtpipe_envs::collect::{self, Episode, ObsSeries, Tier};
 use dtpipe_envs::controllers::Task;
 use dtpipe_envs::replay::{self, OBS_TOLERANCE, ReplayDemo, STATE_TOLERANCE, StepError};
 use dtpipe_envs::{EnvSetup, PoolConfig, WorkerConfig, WorkerPool};
+
+use crate::TierArg;
 use dtpipe_robomimic::{DemoRecord, RobomimicFile, RobomimicWriter};
 use indicatif::{ProgressBar, ProgressStyle};
 use ndarray::{Array1, Array2};
@@ -69,13 +71,6 @@ enum TaskArg {
 }
 
 #[derive(Clone, Copy, ValueEnum)]
-enum TierArg {
-    Ph,
-    Mh,
-    Mg,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
 enum PresetArg {
     Paper,
 }
@@ -110,19 +105,15 @@ pub fn run(args: Args) -> Result<()> {
                 .map(|t| {
                     (
                         t,
-                        t.paper_episodes(task),
+                        collect::paper_episodes(t, task),
                         dir.join(format!("{}.hdf5", t.name())),
                     )
                 })
                 .collect()
         }
         _ => {
-            let tier = match args.tier.expect("clap requires --tier") {
-                TierArg::Ph => Tier::Ph,
-                TierArg::Mh => Tier::Mh,
-                TierArg::Mg => Tier::Mg,
-            };
-            let n = args.episodes.unwrap_or(tier.paper_episodes(task));
+            let tier = Tier::from(args.tier.expect("clap requires --tier"));
+            let n = args.episodes.unwrap_or(collect::paper_episodes(tier, task));
             vec![(
                 tier,
                 n,
@@ -173,7 +164,7 @@ fn collect_file(
 ) -> Result<()> {
     let specs = collect::plan(task, tier, n, args.horizon)?;
     let mut writer = RobomimicWriter::create(path, args.overwrite)?;
-    let env_args = pool.env().env_args.to_pretty_string();
+    let env_args = dtpipe_envs::robomimic_json(&pool.env().env_args);
     let retries_before = pool.stats().retries;
     let start = Instant::now();
     let bar = progress(n, &format!("{} {} episodes", task.name(), tier.name()));

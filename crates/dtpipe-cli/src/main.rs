@@ -8,7 +8,8 @@ mod synth;
 
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{Parser, Subcommand, ValueEnum};
+use dtpipe_core::Tier;
 
 #[derive(Parser)]
 #[command(
@@ -33,6 +34,24 @@ enum Command {
     /// Scripted robosuite demonstrations in robomimic's HDF5 layout (ph / mh / mg tiers), or
     /// with --replay, the one-step physical replay check of such a file.
     Collect(collect::Args),
+}
+
+/// A quality tier on the command line (`--tier ph|mh|mg`).
+#[derive(Clone, Copy, ValueEnum)]
+pub enum TierArg {
+    Ph,
+    Mh,
+    Mg,
+}
+
+impl From<TierArg> for Tier {
+    fn from(tier: TierArg) -> Self {
+        match tier {
+            TierArg::Ph => Tier::Ph,
+            TierArg::Mh => Tier::Mh,
+            TierArg::Mg => Tier::Mg,
+        }
+    }
 }
 
 fn main() -> ExitCode {

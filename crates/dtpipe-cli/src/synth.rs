@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 
+use crate::TierArg;
 use anyhow::Result;
-use clap::ValueEnum;
 use dtpipe_robomimic::synthetic::{self, SyntheticConfig, Tier};
 
 #[derive(clap::Args)]
@@ -24,19 +24,8 @@ pub struct Args {
     overwrite: bool,
 }
 
-#[derive(Clone, Copy, ValueEnum)]
-enum TierArg {
-    Ph,
-    Mh,
-    Mg,
-}
-
 pub fn run(args: Args) -> Result<()> {
-    let tier = match args.tier {
-        TierArg::Ph => Tier::Ph,
-        TierArg::Mh => Tier::Mh,
-        TierArg::Mg => Tier::Mg,
-    };
+    let tier = Tier::from(args.tier);
     let config = SyntheticConfig {
         tier,
         demos: args.demos,

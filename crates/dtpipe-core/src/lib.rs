@@ -8,9 +8,11 @@
 pub mod episode;
 pub mod reward;
 pub mod stats;
+pub mod tier;
 
 pub use episode::Episode;
 pub use reward::{
     BonusMode, RewardKind, RewardSpec, RewardTracker, ShapedEpisode, SuccessSignal, return_to_go,
 };
 pub use stats::{FeatureStats, percentile, percentiles_0_to_100};
+pub use tier::Tier;

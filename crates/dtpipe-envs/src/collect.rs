@@ -27,52 +27,33 @@ pub const MAX_ATTEMPTS: usize = 64;
 /// shortly after the task is done.
 pub const SUCCESS_TAIL: usize = 5;
 
-/// A collection's quality tier.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Tier {
-    /// One proficient operator; every demo succeeds (failed attempts are discarded).
-    Ph,
-    /// Six operators, two per skill level; every demo succeeds.
-    Mh,
-    /// Machine policies of graded competence; fixed-length rollouts, mostly failures.
-    Mg,
+pub use dtpipe_core::Tier;
+
+/// robomimic's dataset size for the tier.
+pub fn paper_episodes(tier: Tier, task: Task) -> usize {
+    match (tier, task) {
+        (Tier::Ph, _) => 200,
+        (Tier::Mh, _) => 300,
+        (Tier::Mg, Task::Lift) => 1500,
+        (Tier::Mg, Task::Can) => 3900,
+    }
 }
 
-impl Tier {
-    pub fn name(self) -> &'static str {
-        match self {
-            Tier::Ph => "ph",
-            Tier::Mh => "mh",
-            Tier::Mg => "mg",
-        }
+/// Horizon when none is given: mg rollouts are exactly 150 steps; for ph/mh it is the
+/// step budget of one attempt.
+pub fn default_horizon(tier: Tier, task: Task) -> usize {
+    match (tier, task) {
+        (Tier::Mg, _) => MG_HORIZON,
+        (_, Task::Lift) => 400,
+        (_, Task::Can) => 800,
     }
+}
 
-    /// robomimic's dataset size for the tier.
-    pub fn paper_episodes(self, task: Task) -> usize {
-        match (self, task) {
-            (Tier::Ph, _) => 200,
-            (Tier::Mh, _) => 300,
-            (Tier::Mg, Task::Lift) => 1500,
-            (Tier::Mg, Task::Can) => 3900,
-        }
-    }
-
-    /// Horizon when none is given: mg rollouts are exactly 150 steps; for ph/mh it is the
-    /// step budget of one attempt.
-    pub fn default_horizon(self, task: Task) -> usize {
-        match (self, task) {
-            (Tier::Mg, _) => MG_HORIZON,
-            (_, Task::Lift) => 400,
-            (_, Task::Can) => 800,
-        }
-    }
-
-    fn code(self) -> u64 {
-        match self {
-            Tier::Ph => 1,
-            Tier::Mh => 2,
-            Tier::Mg => 3,
-        }
+fn tier_code(tier: Tier) -> u64 {
+    match tier {
+        Tier::Ph => 1,
+        Tier::Mh => 2,
+        Tier::Mg => 3,
     }
 }
 
@@ -100,7 +81,7 @@ pub fn plan(
     episodes: usize,
     horizon: Option<usize>,
 ) -> Result<Vec<EpisodeSpec>> {
-    let horizon = horizon.unwrap_or(tier.default_horizon(task));
+    let horizon = horizon.unwrap_or(default_horizon(tier, task));
     if horizon == 0 {
         bail!("the horizon must be at least 1 step");
     }
@@ -146,7 +127,7 @@ fn splitmix64(mut x: u64) -> u64 {
 /// The env seed of attempt `attempt` of episode `job` (see the module docs).
 pub fn episode_seed(seed: u64, tier: Tier, job: usize, attempt: usize) -> u64 {
     assert!(attempt < MAX_ATTEMPTS, "attempt {attempt} out of range");
-    let base = splitmix64(splitmix64(seed) ^ tier.code()) % EVAL_SEED_START;
+    let base = splitmix64(splitmix64(seed) ^ tier_code(tier)) % EVAL_SEED_START;
     (base + 64 * job as u64 + attempt as u64) % EVAL_SEED_START
 }
 

@@ -25,7 +25,7 @@ pub mod replay;
 mod worker;
 
 pub use frame::MAX_FRAME_BYTES;
-pub use json::OrderedJson;
+pub use json::robomimic_json;
 pub use pool::{Attempt, PoolConfig, PoolStats, WorkerPool};
 pub use python::{SETUP_HINT, find_python};
 pub use worker::{

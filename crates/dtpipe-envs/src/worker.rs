@@ -12,7 +12,6 @@ use serde::Deserialize;
 use serde::de::DeserializeOwned;
 use serde_json::{Value, json};
 
-use crate::OrderedJson;
 use crate::frame::{Frame, read_frame, write_frame};
 use crate::python::SETUP_HINT;
 
@@ -108,7 +107,7 @@ impl WorkerError {
 #[derive(Debug, Clone)]
 pub struct MakeReply {
     /// Exactly as the worker sent them, key order included.
-    pub env_args: OrderedJson,
+    pub env_args: serde_json::Value,
     pub action_dim: usize,
     pub obs_keys: BTreeMap<String, usize>,
     pub state_dim: usize,
@@ -431,7 +430,7 @@ impl Worker {
         self.parse_response("make", &bytes)?;
         #[derive(Deserialize)]
         struct Reply {
-            env_args: OrderedJson,
+            env_args: serde_json::Value,
             action_dim: usize,
             obs_keys: BTreeMap<String, usize>,
             state_dim: usize,
@@ -495,12 +494,12 @@ impl Worker {
     }
 
     /// The env's `env_args`, exactly as the worker sent them.
-    pub fn env_args(&mut self) -> Result<OrderedJson, WorkerError> {
+    pub fn env_args(&mut self) -> Result<serde_json::Value, WorkerError> {
         let bytes = self.call_raw("env_args", &json!({"op": "env_args"}), self.timeout)?;
         self.parse_response("env_args", &bytes)?;
         #[derive(Deserialize)]
         struct Reply {
-            env_args: OrderedJson,
+            env_args: serde_json::Value,
         }
         serde_json::from_slice::<Reply>(&bytes)
             .map(|r| r.env_args)

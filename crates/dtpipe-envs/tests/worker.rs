@@ -52,7 +52,7 @@ fn protocol_round_trip_and_a_scripted_lift_episode() {
         text.starts_with(r#"{"env_name":"Lift","env_version":"#),
         "{text}"
     );
-    assert_eq!(args.get("type").unwrap().to_value(), serde_json::json!(1));
+    assert_eq!(args["type"], serde_json::json!(1));
     assert!(!text.contains("seed"));
 
     let a = w.reset(7).unwrap();

@@ -16,26 +16,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::{DataError, DemoRecord, RobomimicWriter};
 
-/// The quality tiers of robomimic's datasets.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Tier {
-    /// One proficient operator: near-optimal, every demo succeeds.
-    Ph,
-    /// Six operators, two each at three skill levels (better, okay, worse); every demo succeeds.
-    Mh,
-    /// Machine-generated rollouts of graded competence, all exactly 150 steps, mostly failures.
-    Mg,
-}
-
-impl Tier {
-    pub fn name(self) -> &'static str {
-        match self {
-            Tier::Ph => "ph",
-            Tier::Mh => "mh",
-            Tier::Mg => "mg",
-        }
-    }
-}
+pub use dtpipe_core::Tier;
 
 /// What to generate.
 #[derive(Debug, Clone, Copy)]
