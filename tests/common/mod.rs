@@ -10,10 +10,6 @@ pub fn dtpipe(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_dtpipe"))
         .args(args)
         .env("DTPIPE_LOG", "warn")
-        // Tests run in threads of one process that also writes HDF5 files; a child spawned while
-        // another thread holds a file inherits its descriptor and HDF5's lock on it, which would
-        // make an unrelated test's read fail. Real use has no such sharing.
-        .env("HDF5_USE_FILE_LOCKING", "FALSE")
         .output()
         .expect("dtpipe runs")
 }
