@@ -5,12 +5,13 @@
 #
 # 1. `dtpipe collect --task lift --tier mg` (fixed 150-step rollouts) with 1, 2 and 4 workers:
 #    env steps/s of the collection itself (worker start-up excluded), from collect's summary.
-# 2. Bridge overhead per step: Lift steps timed from Rust through the worker protocol, against
-#    the same step served inside Python with no pipe and no framing (the worker's own handler,
-#    JSON included, and the bare op), plus a no-op request's round trip.
+# 2. Bridge overhead per step: the same Lift steps timed from Rust through the worker protocol
+#    and, inside the worker, the op alone (the `timing` request flag), so the difference is what
+#    the bridge adds to stepping the env directly in Python; plus a no-op request's round trip.
 #
-# The Rust side is a dev build: its cost is the pipe and JSON, not optimisation-sensitive
-# compute. Needs the set-up's venv (bash scripts/setup.sh).
+# Release builds: the bridge's share is small enough that an unoptimised JSON parse shows
+# (~5.5 % per step in a dev build against ~4.5 % in release). Needs the set-up's venv
+# (bash scripts/setup.sh).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -20,9 +21,9 @@ PY=${DTPIPE_PYTHON:-.venv/bin/python}
 [ -x "$PY" ] || { echo "no simulator venv at $PY: run bash scripts/setup.sh" >&2; exit 1; }
 export MUJOCO_GL=${MUJOCO_GL:-disable}
 
-cargo build -q -p dtpipe-cli
-cargo build -q -p dtpipe-envs --example bridge_bench
-DTPIPE=target/debug/dtpipe
+cargo build -q --release -p dtpipe-cli
+cargo build -q --release -p dtpipe-envs --example bridge_bench
+DTPIPE=target/release/dtpipe
 OUT=$(mktemp -d)
 trap 'rm -rf "$OUT"' EXIT
 
@@ -39,27 +40,4 @@ done
 
 echo
 echo "## bridge overhead per step (lift, $STEPS steps)"
-"$PY" - "$STEPS" <<'PYEOF'
-import json, sys, time
-from dtpipe_sim.worker import SimWorker
-
-steps = int(sys.argv[1])
-w = SimWorker()
-w.op_make({"task": "lift"})
-w.op_reset({"seed": 0})
-action = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]
-req = json.dumps({"op": "step", "action": action}).encode()
-for _ in range(20):
-    w.op_step({"action": action})
-t = time.perf_counter()
-for _ in range(steps):
-    w.op_step({"action": action})
-bare = (time.perf_counter() - t) / steps * 1e6
-t = time.perf_counter()
-for _ in range(steps):
-    json.dumps(w.handle(req), separators=(",", ":")).encode()
-handled = (time.perf_counter() - t) / steps * 1e6
-print(f"python_op_step_us {bare:.1f}")
-print(f"python_handle_json_us {handled:.1f}")
-PYEOF
-target/debug/examples/bridge_bench "$STEPS"
+target/release/examples/bridge_bench "$STEPS"

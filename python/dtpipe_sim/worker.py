@@ -426,7 +426,11 @@ class SimWorker:
         if handler is None:
             return {"ok": False, "error": f"unknown op '{op}'"}
         try:
+            started = time.perf_counter()
             result = handler(req)
+            if req.get("timing") is True:
+                # What the op itself cost inside Python, so a client can tell it from the bridge's.
+                result["op_us"] = (time.perf_counter() - started) * 1e6
         except RequestError as exc:
             return {"ok": False, "error": str(exc)}
         except Exception as exc:  # a failing env must not take the worker down
