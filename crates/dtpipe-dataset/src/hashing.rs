@@ -45,19 +45,7 @@ pub fn hex(bytes: &[u8]) -> String {
 /// The sha256 of a file, streamed.
 pub fn sha256_file(path: &std::path::Path) -> io::Result<String> {
     let mut file = std::fs::File::open(path)?;
-    let mut hasher = Sha256::new();
-    io::copy(&mut file, &mut HashWrite(&mut hasher))?;
-    Ok(hex(&hasher.finalize()))
-}
-
-struct HashWrite<'a>(&'a mut Sha256);
-
-impl Write for HashWrite<'_> {
-    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
-        self.0.update(buf);
-        Ok(buf.len())
-    }
-    fn flush(&mut self) -> io::Result<()> {
-        Ok(())
-    }
+    let mut sink = HashingWriter::new(io::sink());
+    io::copy(&mut file, &mut sink)?;
+    Ok(sink.finish()?.1)
 }
