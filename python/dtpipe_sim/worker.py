@@ -391,6 +391,15 @@ class SimWorker:
             "gripper_speed": float(robot.gripper["right"].speed),
             "gripper_action": self._gripper_action(),
             "object_layout": self._object_layout(),
+            # The flattened state is [time, qpos (nq), qvel (nv)]; free joints (loose objects)
+            # get their own replay tolerance on velocity, so say where they are.
+            "nq": int(env.sim.model.nq),
+            "nv": int(env.sim.model.nv),
+            "free_joint_qvel": [
+                [int(env.sim.model.jnt_dofadr[j]), int(env.sim.model.jnt_dofadr[j]) + 6]
+                for j in range(env.sim.model.njnt)
+                if int(env.sim.model.jnt_type[j]) == 0  # mjJNT_FREE
+            ],
         }
         arena = getattr(env.model, "mujoco_arena", None)
         if hasattr(arena, "table_offset"):

@@ -7,7 +7,9 @@ use anyhow::{Context, Result, bail, ensure};
 use clap::ValueEnum;
 use dtpipe_envs::collect::{self, Episode, ObsSeries, Tier};
 use dtpipe_envs::controllers::Task;
-use dtpipe_envs::replay::{self, OBS_TOLERANCE, ReplayDemo, STATE_TOLERANCE, StepError};
+use dtpipe_envs::replay::{
+    self, OBJECT_VELOCITY_TOLERANCE, OBS_TOLERANCE, ReplayDemo, STATE_TOLERANCE, StepError,
+};
 use dtpipe_envs::{EnvSetup, PoolConfig, WorkerConfig, WorkerPool};
 
 use crate::TierArg;
@@ -59,7 +61,8 @@ pub struct Args {
     #[arg(long, default_value_t = 60.0)]
     timeout: f64,
     /// Instead of collecting: replay FILE one step at a time and check every step reproduces
-    /// the recorded next state (max abs error ≤ 1e-3) and next obs (≤ 1e-2).
+    /// the recorded next state (max abs error ≤ 1e-3 on qpos and robot qvel, ≤ 1.0 on free
+    /// objects' velocities) and next obs (≤ 1e-2).
     #[arg(long, conflicts_with_all = ["task", "tier", "episodes", "output", "preset", "output_dir", "horizon", "overwrite"])]
     replay: Option<PathBuf>,
 }
@@ -301,6 +304,7 @@ fn percentiles(mut values: Vec<f64>) -> String {
 
 fn report_replay(path: &Path, demos: &[String], all: &[(usize, StepError)]) -> Result<()> {
     let state: Vec<f64> = all.iter().filter_map(|(_, e)| e.state).collect();
+    let objects: Vec<f64> = all.iter().filter_map(|(_, e)| e.object_velocity).collect();
     let obs: Vec<f64> = all.iter().map(|(_, e)| e.obs).collect();
     println!(
         "replayed {}: {} demos, {} steps, one step at a time",
@@ -309,11 +313,15 @@ fn report_replay(path: &Path, demos: &[String], all: &[(usize, StepError)]) -> R
         all.len()
     );
     println!(
-        "  next state (qpos, qvel) max abs error: {}  (tolerance {STATE_TOLERANCE:e})",
+        "  next state (qpos, robot qvel) max abs error: {}  (tolerance {STATE_TOLERANCE:e})",
         percentiles(state)
     );
     println!(
-        "  next obs max abs error:                {}  (tolerance {OBS_TOLERANCE:e})",
+        "  next free-object velocity max abs error:     {}  (tolerance {OBJECT_VELOCITY_TOLERANCE:e})",
+        percentiles(objects)
+    );
+    println!(
+        "  next obs max abs error:                      {}  (tolerance {OBS_TOLERANCE:e})",
         percentiles(obs)
     );
     let mut worst_key: BTreeMap<&str, f64> = BTreeMap::new();
@@ -323,7 +331,12 @@ fn report_replay(path: &Path, demos: &[String], all: &[(usize, StepError)]) -> R
     }
     let bad: Vec<&(usize, StepError)> = all
         .iter()
-        .filter(|(_, e)| e.state.is_some_and(|s| s > STATE_TOLERANCE) || e.obs > OBS_TOLERANCE)
+        .filter(|(_, e)| {
+            e.state.is_some_and(|s| s > STATE_TOLERANCE)
+                || e.object_velocity
+                    .is_some_and(|v| v > OBJECT_VELOCITY_TOLERANCE)
+                || e.obs > OBS_TOLERANCE
+        })
         .collect();
     if bad.is_empty() {
         println!("  every step within tolerance");
@@ -331,10 +344,11 @@ fn report_replay(path: &Path, demos: &[String], all: &[(usize, StepError)]) -> R
     }
     for (job, e) in bad.iter().take(10) {
         println!(
-            "  over tolerance: {} step {}: state {}, obs {:.3e} (`{}`)",
+            "  over tolerance: {} step {}: state {}, object velocity {}, obs {:.3e} (`{}`)",
             demos[*job],
             e.step,
             e.state.map_or("-".into(), |s| format!("{s:.3e}")),
+            e.object_velocity.map_or("-".into(), |s| format!("{s:.3e}")),
             e.obs,
             e.obs_key
         );

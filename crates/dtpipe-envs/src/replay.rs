@@ -9,8 +9,9 @@
 //! `g_0 = 0`, `g_{t+1} = clip(g_t + speed · sign(a_t[6]), -1, 1)` with `speed` from the
 //! worker's `info` (0.2), sent as `[-g, g]` (`[0.0]` at a fresh reset).
 //!
-//! Tolerances: [`STATE_TOLERANCE`] on the max abs state error, [`OBS_TOLERANCE`] on the max abs
-//! obs error. Most steps replay to ~1e-7–1e-6 (`robot0_joint_acc` to ~4e-5, as accelerations
+//! Tolerances: [`STATE_TOLERANCE`] on the max abs error of qpos and of the robot's qvel,
+//! [`OBJECT_VELOCITY_TOLERANCE`] on the velocities of free joints (loose objects), and
+//! [`OBS_TOLERANCE`] on the max abs obs error. Most steps replay to ~1e-7–1e-6 (`robot0_joint_acc` to ~4e-5, as accelerations
 //! amplify small state differences), but a contact-rich step can reach ~1e-4 (1.3e-4 measured
 //! at a Can grasp), presumably because MuJoCo's solver warm-start is not part of the flattened
 //! state robomimic stores. The state tolerance, 1e-3, sits above that and below the replay
@@ -22,8 +23,14 @@ use anyhow::{Context, Result, bail};
 use crate::collect::ObsSeries;
 use crate::worker::{ResetTo, Worker};
 
-/// Largest allowed max-abs error between the replayed and the recorded next state (qpos, qvel).
+/// Largest allowed max-abs error between the replayed and the recorded next state: every qpos
+/// and the qvel of every joint that is not a free joint.
 pub const STATE_TOLERANCE: f64 = 1e-3;
+/// Largest allowed max-abs error of a free joint's velocities (a loose object's). At contacts
+/// these depend on solver state that robomimic's flattened states do not hold (measured up to
+/// 0.17 on noisy Can mg rollouts, while every qpos of the same steps replayed within 1.4e-4);
+/// the positions they integrate to are held to [`STATE_TOLERANCE`] at the same step.
+pub const OBJECT_VELOCITY_TOLERANCE: f64 = 1.0;
 /// Largest allowed max-abs error between the replayed and the recorded next obs, any key.
 pub const OBS_TOLERANCE: f64 = 1e-2;
 
@@ -45,8 +52,11 @@ pub struct ReplayDemo<'a> {
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepError {
     pub step: usize,
-    /// Max abs difference from `s_{t+1}` over qpos and qvel; `None` at the last step.
+    /// Max abs difference from `s_{t+1}` over qpos and non-free-joint qvel; `None` at the last
+    /// step.
     pub state: Option<f64>,
+    /// Max abs difference over the free joints' qvel; `None` at the last step.
+    pub object_velocity: Option<f64>,
     /// Max abs difference from `next_obs[t]`, over all keys.
     pub obs: f64,
     /// The obs key with the largest difference.
@@ -81,6 +91,7 @@ pub fn replay_demo(worker: &mut Worker, demo: &ReplayDemo) -> Result<Vec<StepErr
     // The speed is a property of the gripper model; ask the env, after building the demo's model.
     let mut errors = Vec::with_capacity(demo.len);
     let mut ramp: Vec<f64> = Vec::new();
+    let mut layout = StateLayout::default();
     for t in 0..demo.len {
         let state = &demo.states[t * demo.state_dim..(t + 1) * demo.state_dim];
         let g = ramp.get(t).copied().unwrap_or(0.0);
@@ -94,14 +105,18 @@ pub fn replay_demo(worker: &mut Worker, demo: &ReplayDemo) -> Result<Vec<StepErr
             })
             .with_context(|| format!("{}: reset_to step {t}", demo.name))?;
         if t == 0 {
-            let speed = worker.info()?.gripper_speed;
-            ramp = gripper_ramp(demo.actions, demo.action_dim, speed);
+            let info = worker.info()?;
+            ramp = gripper_ramp(demo.actions, demo.action_dim, info.gripper_speed);
+            layout = StateLayout {
+                nq: info.nq,
+                free_joint_qvel: info.free_joint_qvel,
+            };
         }
         let action = &demo.actions[t * demo.action_dim..(t + 1) * demo.action_dim];
         let step = worker
             .step(action)
             .with_context(|| format!("{}: step {t}", demo.name))?;
-        let state_err = if t + 1 < demo.len {
+        let (state_err, object_velocity) = if t + 1 < demo.len {
             let next = &demo.states[(t + 1) * demo.state_dim..(t + 2) * demo.state_dim];
             if step.state.len() != next.len() {
                 bail!(
@@ -111,10 +126,10 @@ pub fn replay_demo(worker: &mut Worker, demo: &ReplayDemo) -> Result<Vec<StepErr
                     next.len()
                 );
             }
-            // Index 0 is the sim time.
-            Some(max_abs(&step.state[1..], &next[1..]))
+            let (state, objects) = layout.errors(&step.state, next);
+            (Some(state), Some(objects))
         } else {
-            None
+            (None, None)
         };
         let mut obs_err = 0.0f64;
         let mut obs_key = String::new();
@@ -140,11 +155,44 @@ pub fn replay_demo(worker: &mut Worker, demo: &ReplayDemo) -> Result<Vec<StepErr
         errors.push(StepError {
             step: t,
             state: state_err,
+            object_velocity,
             obs: obs_err,
             obs_key,
         });
     }
     Ok(errors)
+}
+
+/// Where the free joints' velocities sit in a flattened state `[time, qpos (nq), qvel]`.
+#[derive(Debug, Clone, Default)]
+struct StateLayout {
+    nq: usize,
+    free_joint_qvel: Vec<[usize; 2]>,
+}
+
+impl StateLayout {
+    /// (max abs error over qpos and non-free qvel, max abs error over free-joint qvel).
+    fn errors(&self, got: &[f64], want: &[f64]) -> (f64, f64) {
+        let qvel_start = 1 + self.nq;
+        let free = |i: usize| {
+            i >= qvel_start
+                && self
+                    .free_joint_qvel
+                    .iter()
+                    .any(|r| (r[0]..r[1]).contains(&(i - qvel_start)))
+        };
+        let (mut state, mut objects) = (0.0f64, 0.0f64);
+        // Index 0 is the sim time.
+        for (i, (x, y)) in got.iter().zip(want).enumerate().skip(1) {
+            let e = (x - y).abs();
+            if free(i) {
+                objects = objects.max(e);
+            } else {
+                state = state.max(e);
+            }
+        }
+        (state, objects)
+    }
 }
 
 fn max_abs(a: &[f64], b: &[f64]) -> f64 {
@@ -157,6 +205,24 @@ fn max_abs(a: &[f64], b: &[f64]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn free_joint_velocities_are_measured_apart() {
+        // time, qpos (nq = 3), qvel (nv = 8): a 2-dof robot and one free joint at qvel 2..8.
+        let layout = StateLayout {
+            nq: 3,
+            free_joint_qvel: vec![[2, 8]],
+        };
+        let want = vec![0.0; 12];
+        let mut got = want.clone();
+        got[0] = 9.0; // time is ignored
+        got[2] = 1e-4; // qpos
+        got[5] = 2e-4; // robot qvel
+        got[9] = 0.3; // the object's angular velocity
+        assert_eq!(layout.errors(&got, &want), (2e-4, 0.3));
+        got[1] = 5e-3;
+        assert_eq!(layout.errors(&got, &want).0, 5e-3);
+    }
 
     #[test]
     fn gripper_ramp_follows_the_sign_of_the_command() {

@@ -147,6 +147,11 @@ pub struct Info {
     pub gripper_speed: f64,
     pub gripper_action: Vec<f64>,
     pub object_layout: Vec<ObjectEntry>,
+    /// Sizes of qpos and qvel in the flattened state `[time, qpos, qvel]`.
+    pub nq: usize,
+    pub nv: usize,
+    /// `[start, end)` ranges in qvel of each free joint (a loose object's 6 velocities).
+    pub free_joint_qvel: Vec<[usize; 2]>,
     #[serde(default)]
     pub table_height: Option<f64>,
     #[serde(default)]
