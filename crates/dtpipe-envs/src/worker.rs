@@ -177,12 +177,23 @@ pub struct ResetTo<'a> {
     pub gripper_action: Option<&'a [f64]>,
 }
 
+/// What the stderr thread has taken in so far.
+#[derive(Default)]
+struct StderrTail {
+    /// The last [`STDERR_TAIL_LINES`] lines.
+    lines: VecDeque<String>,
+    /// Lines read in all.
+    total: usize,
+    /// The worker closed its stderr.
+    eof: bool,
+}
+
 /// A running worker process.
 pub struct Worker {
     child: Child,
     stdin: Option<ChildStdin>,
     responses: Receiver<Frame>,
-    stderr: Arc<Mutex<VecDeque<String>>>,
+    stderr: Arc<Mutex<StderrTail>>,
     timeout: Duration,
     startup_timeout: Duration,
     broken: Option<String>,
@@ -222,7 +233,7 @@ impl Worker {
                 }
             })
             .expect("spawning a thread");
-        let stderr = Arc::new(Mutex::new(VecDeque::new()));
+        let stderr = Arc::new(Mutex::new(StderrTail::default()));
         let tail = Arc::clone(&stderr);
         let pid = child.id();
         std::thread::Builder::new()
@@ -242,12 +253,14 @@ impl Worker {
                     }
                     tracing::trace!("worker {pid}: {text}");
                     let mut tail = tail.lock().unwrap_or_else(|e| e.into_inner());
-                    if tail.len() == STDERR_TAIL_LINES {
-                        tail.pop_front();
+                    if tail.lines.len() == STDERR_TAIL_LINES {
+                        tail.lines.pop_front();
                     }
-                    tail.push_back(text);
+                    tail.lines.push_back(text);
+                    tail.total += 1;
                     line.clear();
                 }
+                tail.lock().unwrap_or_else(|e| e.into_inner()).eof = true;
             })
             .expect("spawning a thread");
         let mut worker = Self {
@@ -284,7 +297,32 @@ impl Worker {
     /// The last lines the worker wrote to stderr.
     pub fn stderr_tail(&self) -> String {
         let tail = self.stderr.lock().unwrap_or_else(|e| e.into_inner());
-        tail.iter().map(|l| format!("  {l}\n")).collect()
+        tail.lines.iter().map(|l| format!("  {l}\n")).collect()
+    }
+
+    /// Waits briefly for the stderr thread to take in what a failing worker wrote: the fault is
+    /// often seen on stdout before the lines printed just before it have been read. Returns at
+    /// stderr's end, once it has been quiet for a moment after some output, or after 300 ms.
+    fn settle_stderr(&self) {
+        let deadline = Instant::now() + Duration::from_millis(300);
+        let mut seen = usize::MAX;
+        let mut quiet_since = Instant::now();
+        while Instant::now() < deadline {
+            let (total, eof) = {
+                let tail = self.stderr.lock().unwrap_or_else(|e| e.into_inner());
+                (tail.total, tail.eof)
+            };
+            if eof {
+                return;
+            }
+            if total != seen {
+                seen = total;
+                quiet_since = Instant::now();
+            } else if total > 0 && quiet_since.elapsed() >= Duration::from_millis(30) {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
     }
 
     /// Whether a fault made this worker unusable.
@@ -378,6 +416,7 @@ impl Worker {
     }
 
     fn garbage(&mut self, op: &str, detail: String) -> WorkerError {
+        self.settle_stderr();
         let err = WorkerError::Garbage {
             pid: self.pid(),
             op: op.into(),
@@ -390,8 +429,7 @@ impl Worker {
 
     fn fault_after_eof(&mut self, op: &str) -> WorkerError {
         let status = self.wait_exit(Duration::from_secs(3));
-        // Give the stderr thread a moment to take in the last lines (a traceback).
-        std::thread::sleep(Duration::from_millis(50));
+        self.settle_stderr();
         let err = WorkerError::Exited {
             pid: self.pid(),
             op: op.into(),
