@@ -126,10 +126,18 @@ impl WorkerPool {
         let abort = AtomicBool::new(false);
         let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
         let (tx, rx) = channel::<(usize, T)>();
+        // The first error stops the run: every worker thread and the sink loop check `abort`.
+        let fail = |e: anyhow::Error| {
+            abort.store(true, Ordering::Relaxed);
+            failure
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .get_or_insert(e);
+        };
         std::thread::scope(|s| {
             for slot in &self.slots {
                 let tx = tx.clone();
-                let (next, abort, failure, episode) = (&next, &abort, &failure, &episode);
+                let (next, abort, fail, episode) = (&next, &abort, &fail, &episode);
                 s.spawn(move || {
                     let mut slot = slot.lock().unwrap_or_else(|e| e.into_inner());
                     while !abort.load(Ordering::Relaxed) {
@@ -145,11 +153,7 @@ impl WorkerPool {
                             }
                             Ok(None) => break,
                             Err(e) => {
-                                abort.store(true, Ordering::Relaxed);
-                                failure
-                                    .lock()
-                                    .unwrap_or_else(|e| e.into_inner())
-                                    .get_or_insert(e);
+                                fail(e);
                                 break;
                             }
                         }
@@ -167,11 +171,7 @@ impl WorkerPool {
                 pending.insert(job, value);
                 while let Some(value) = pending.remove(&want) {
                     if let Err(e) = sink(want, value) {
-                        abort.store(true, Ordering::Relaxed);
-                        failure
-                            .lock()
-                            .unwrap_or_else(|e| e.into_inner())
-                            .get_or_insert(e);
+                        fail(e);
                         break;
                     }
                     want += 1;
