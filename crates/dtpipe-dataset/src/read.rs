@@ -6,6 +6,7 @@ use std::path::Path;
 use anyhow::{Context, Result, bail};
 use arrow::array::{Array, AsArray, FixedSizeListArray, RecordBatch};
 use arrow::datatypes::{Float32Type, Int32Type};
+use parquet::arrow::ProjectionMask;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
 /// The rows of one windows shard, as flat row-major arrays.
@@ -49,13 +50,90 @@ pub struct StepRows {
 }
 
 fn batches(path: &Path) -> Result<Vec<RecordBatch>> {
+    select(path, None, None)
+}
+
+fn builder(path: &Path) -> Result<ParquetRecordBatchReaderBuilder<File>> {
     let file = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .with_context(|| format!("{} is not a Parquet file", path.display()))?
-        .build()?;
-    reader
+    ParquetRecordBatchReaderBuilder::try_new(file)
+        .with_context(|| format!("{} is not a Parquet file", path.display()))
+}
+
+/// The batches of some row groups (all when `None`) and some columns (all when `None`).
+fn select(
+    path: &Path,
+    row_groups: Option<Vec<usize>>,
+    columns: Option<&[&str]>,
+) -> Result<Vec<RecordBatch>> {
+    let mut builder = builder(path)?;
+    if let Some(row_groups) = row_groups {
+        builder = builder.with_row_groups(row_groups);
+    }
+    if let Some(columns) = columns {
+        let fields = builder.schema().fields();
+        let mut roots = Vec::with_capacity(columns.len());
+        for name in columns {
+            match fields.iter().position(|f| f.name() == name) {
+                Some(i) => roots.push(i),
+                None => bail!("{}: no column `{name}`", path.display()),
+            }
+        }
+        let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
+        builder = builder.with_projection(mask);
+    }
+    builder
+        .build()
+        .with_context(|| format!("reading {}", path.display()))?
         .collect::<Result<Vec<_>, _>>()
         .with_context(|| format!("reading {}", path.display()))
+}
+
+/// Rows per row group of a Parquet file: the unit that training streams.
+pub fn row_group_rows(path: &Path) -> Result<Vec<usize>> {
+    let builder = builder(path)?;
+    Ok(builder
+        .metadata()
+        .row_groups()
+        .iter()
+        .map(|rg| rg.num_rows() as usize)
+        .collect())
+}
+
+/// Who each row of a windows file belongs to, without the (large) token columns.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct WindowKeys {
+    pub episode: Vec<String>,
+    pub source: Vec<String>,
+    pub filter_keys: Vec<Vec<String>>,
+}
+
+/// The `episode`, `source` and `filter_keys` columns of one row group of a windows file.
+pub fn read_window_keys(path: &Path, row_group: usize) -> Result<WindowKeys> {
+    let mut out = WindowKeys::default();
+    let columns = ["episode", "source", "filter_keys"];
+    for b in select(path, Some(vec![row_group]), Some(&columns))? {
+        out.episode.extend(strings(column(&b, "episode", path)?));
+        out.source.extend(strings(column(&b, "source", path)?));
+        out.filter_keys
+            .extend(string_lists(column(&b, "filter_keys", path)?));
+    }
+    Ok(out)
+}
+
+/// Each episode's return (its `rtg` at `t = 0`) from one steps file, as (episode, return).
+pub fn read_episode_returns(path: &Path) -> Result<Vec<(String, f32)>> {
+    let mut out = Vec::new();
+    for b in select(path, None, Some(&["episode", "t", "rtg"]))? {
+        let episode = column(&b, "episode", path)?.as_string::<i32>();
+        let t = column(&b, "t", path)?.as_primitive::<Int32Type>().values();
+        let rtg = scalars(column(&b, "rtg", path)?);
+        for i in 0..t.len() {
+            if t[i] == 0 {
+                out.push((episode.value(i).to_owned(), rtg[i]));
+            }
+        }
+    }
+    Ok(out)
 }
 
 fn column<'a>(batch: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a dyn Array> {
@@ -94,8 +172,17 @@ fn bools(a: &dyn Array) -> impl Iterator<Item = bool> + '_ {
 }
 
 pub fn read_windows(path: &Path) -> Result<WindowRows> {
+    windows_from(path, batches(path)?)
+}
+
+/// One row group of a windows file.
+pub fn read_windows_row_group(path: &Path, row_group: usize) -> Result<WindowRows> {
+    windows_from(path, select(path, Some(vec![row_group]), None)?)
+}
+
+fn windows_from(path: &Path, batches: Vec<RecordBatch>) -> Result<WindowRows> {
     let mut out = WindowRows::default();
-    for b in batches(path)? {
+    for b in batches {
         out.episode.extend(strings(column(&b, "episode", path)?));
         out.source.extend(strings(column(&b, "source", path)?));
         out.filter_keys

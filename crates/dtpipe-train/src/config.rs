@@ -1,0 +1,388 @@
+//! Plain configuration structs: what a model is, how it is trained, and the run's record of both.
+//! Everything here is serde, so `config.json` of a run rebuilds the model without the data.
+
+use anyhow::{Result, bail};
+use serde::{Deserialize, Serialize};
+
+/// The policy's output distribution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum HeadKind {
+    /// Mixture of `modes` tanh-squashed diagonal Gaussians (the seed's head).
+    Gmm,
+    /// One tanh-squashed diagonal Gaussian.
+    Gaussian,
+    /// tanh(linear), trained with MSE.
+    Deterministic,
+}
+
+impl HeadKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            HeadKind::Gmm => "gmm",
+            HeadKind::Gaussian => "gaussian",
+            HeadKind::Deterministic => "deterministic",
+        }
+    }
+}
+
+/// Which policy family is trained; the baselines share the DT's code path and differ only in
+/// context length, which token parts the model sees, and which episodes it trains on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// Decision Transformer: K tokens of obs ‖ previous action ‖ RTG.
+    Dt,
+    /// The paper's "Naive BC": K = 1, RTG and previous action hidden.
+    Bc,
+    /// BC with the previous action as input (RTG hidden).
+    BcAction,
+    /// BC on the top fraction of training episodes by return.
+    FilteredBc,
+    /// Return-conditioned BC: K = 1 with RTG (and previous action).
+    Rcbc,
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Dt => "dt",
+            Method::Bc => "bc",
+            Method::BcAction => "bc-action",
+            Method::FilteredBc => "filtered-bc",
+            Method::Rcbc => "rcbc",
+        }
+    }
+
+    /// Context lengths other than the DT's are fixed to one token.
+    pub fn fixed_context(self) -> Option<usize> {
+        match self {
+            Method::Dt => None,
+            _ => Some(1),
+        }
+    }
+
+    pub fn sees_prev_action(self) -> bool {
+        !matches!(self, Method::Bc | Method::FilteredBc)
+    }
+
+    pub fn sees_rtg(self) -> bool {
+        matches!(self, Method::Dt | Method::Rcbc)
+    }
+
+    /// The head each method uses unless told otherwise (the paper's BC is Gaussian).
+    pub fn default_head(self) -> HeadKind {
+        match self {
+            Method::Dt | Method::Rcbc => HeadKind::Gmm,
+            Method::Bc | Method::BcAction | Method::FilteredBc => HeadKind::Gaussian,
+        }
+    }
+}
+
+/// Transformer sizes. `tiny` is for tests; `small` and `large` are the paper's Lift-All and
+/// Can-All models.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Preset {
+    Tiny,
+    Small,
+    Large,
+}
+
+impl Preset {
+    /// (d_model, d_ff, layers, heads).
+    pub fn sizes(self) -> (usize, usize, usize, usize) {
+        match self {
+            Preset::Tiny => (32, 64, 2, 2),
+            Preset::Small => (200, 800, 3, 8),
+            Preset::Large => (512, 2048, 4, 8),
+        }
+    }
+}
+
+/// Everything that fixes the network's shape and behaviour. Normalization constants live in
+/// [`Normalization`] beside it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    pub obs_dim: usize,
+    pub action_dim: usize,
+    /// obs ‖ previous action ‖ rtg.
+    pub token_dim: usize,
+    /// Context length K: the positional embedding has K rows.
+    pub context: usize,
+    pub d_model: usize,
+    pub d_ff: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub head: HeadKind,
+    /// GMM modes (ignored by the other heads).
+    pub modes: usize,
+    /// Bounds of the log standard deviation, reached smoothly through tanh.
+    pub log_std_min: f64,
+    pub log_std_max: f64,
+    pub dropout_embedding: f64,
+    pub dropout_ff: f64,
+    pub dropout_qkv: f64,
+    pub dropout_attention: f64,
+    /// Whether the previous-action and RTG parts of a token reach the network (zeroed otherwise).
+    pub use_prev_action: bool,
+    pub use_rtg: bool,
+}
+
+impl ModelConfig {
+    pub fn new(
+        preset: Preset,
+        obs_dim: usize,
+        action_dim: usize,
+        context: usize,
+        head: HeadKind,
+    ) -> Self {
+        let (d_model, d_ff, layers, heads) = preset.sizes();
+        Self {
+            obs_dim,
+            action_dim,
+            token_dim: obs_dim + action_dim + 1,
+            context,
+            d_model,
+            d_ff,
+            layers,
+            heads,
+            head,
+            modes: 5,
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+            dropout_embedding: 0.05,
+            dropout_ff: 0.05,
+            dropout_qkv: 0.05,
+            dropout_attention: 0.0,
+            use_prev_action: true,
+            use_rtg: true,
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if self.token_dim != self.obs_dim + self.action_dim + 1 {
+            bail!(
+                "token_dim {} is not obs_dim {} + action_dim {} + 1",
+                self.token_dim,
+                self.obs_dim,
+                self.action_dim
+            );
+        }
+        if self.context == 0 || self.d_model == 0 || self.layers == 0 || self.heads == 0 {
+            bail!("context, d_model, layers and heads must all be positive");
+        }
+        if !self.d_model.is_multiple_of(self.heads) {
+            bail!(
+                "d_model {} is not divisible by heads {}",
+                self.d_model,
+                self.heads
+            );
+        }
+        if self.head == HeadKind::Gmm && self.modes == 0 {
+            bail!("a GMM head needs at least one mode");
+        }
+        if self.log_std_min >= self.log_std_max {
+            bail!("log_std_min must be below log_std_max");
+        }
+        for (name, p) in [
+            ("dropout_embedding", self.dropout_embedding),
+            ("dropout_ff", self.dropout_ff),
+            ("dropout_qkv", self.dropout_qkv),
+            ("dropout_attention", self.dropout_attention),
+        ] {
+            if !(0.0..1.0).contains(&p) {
+                bail!("{name} = {p} is not in [0, 1)");
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Per-dimension affine normalization of a raw token, fixed from the dataset's statistics:
+/// `(x - mean) / std`, then the hidden parts multiplied by zero. RTG is z-scored with the
+/// training split's RTG mean and std like every other dimension.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Normalization {
+    pub mean: Vec<f32>,
+    /// Already floored at `std_floor`.
+    pub std: Vec<f32>,
+    pub std_floor: f32,
+    /// 1 where the token dimension reaches the network, 0 where the method hides it.
+    pub input_mask: Vec<f32>,
+}
+
+impl Normalization {
+    /// No-op normalization (for tests and benchmarks on synthetic tensors).
+    pub fn identity(config: &ModelConfig) -> Self {
+        let d = config.token_dim;
+        Self {
+            mean: vec![0.0; d],
+            std: vec![1.0; d],
+            std_floor: 0.0,
+            input_mask: input_mask(config),
+        }
+    }
+}
+
+/// The mask of token dimensions that a model with `config` sees.
+pub fn input_mask(config: &ModelConfig) -> Vec<f32> {
+    let (s, a) = (config.obs_dim, config.action_dim);
+    let mut mask = vec![1.0; config.token_dim];
+    if !config.use_prev_action {
+        mask[s..s + a].fill(0.0);
+    }
+    if !config.use_rtg {
+        mask[s + a] = 0.0;
+    }
+    mask
+}
+
+/// Learning-rate shape after warmup.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Schedule {
+    Constant,
+    /// Cosine decay to zero at the last step.
+    Cosine,
+}
+
+/// How the model is trained. Defaults are the seed's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub steps: u64,
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub warmup_steps: u64,
+    pub schedule: Schedule,
+    pub grad_clip: f64,
+    pub seed: u64,
+    pub log_every: u64,
+    /// Validation loss every this many steps (and at the end).
+    pub eval_every: u64,
+    /// Checkpoint `last` every this many steps (and at the end).
+    pub checkpoint_every: u64,
+    /// Rows held in the shuffle buffer (rounded up to whole Parquet row groups).
+    pub shuffle_buffer: usize,
+    /// Batches prepared ahead by the loader thread.
+    pub prefetch: usize,
+    /// At most this many held-out windows are scored for the validation loss.
+    pub max_valid_windows: usize,
+    /// filtered-bc: the fraction of training episodes kept, best returns first.
+    pub filter_top: f64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            steps: 10_000,
+            batch: 256,
+            lr: 5e-4,
+            weight_decay: 1e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            warmup_steps: 2000,
+            schedule: Schedule::Constant,
+            grad_clip: 5.0,
+            seed: 0,
+            log_every: 10,
+            eval_every: 500,
+            checkpoint_every: 1000,
+            shuffle_buffer: 32_768,
+            prefetch: 4,
+            max_valid_windows: 8192,
+            filter_top: 0.1,
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<()> {
+        if self.steps == 0 || self.batch == 0 {
+            bail!("steps and batch must be positive");
+        }
+        if !(self.lr > 0.0) {
+            bail!("lr must be positive");
+        }
+        if self.log_every == 0 || self.eval_every == 0 || self.checkpoint_every == 0 {
+            bail!("log_every, eval_every and checkpoint_every must be positive");
+        }
+        if !(self.filter_top > 0.0 && self.filter_top <= 1.0) {
+            bail!("filter_top = {} is not in (0, 1]", self.filter_top);
+        }
+        if self.prefetch == 0 {
+            bail!("prefetch must be at least 1");
+        }
+        Ok(())
+    }
+
+    /// Learning rate at optimizer step `step` (0-based): linear warmup from lr/warmup, then
+    /// constant or cosine.
+    pub fn lr_at(&self, step: u64) -> f64 {
+        if step < self.warmup_steps {
+            return self.lr * (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        match self.schedule {
+            Schedule::Constant => self.lr,
+            Schedule::Cosine => {
+                let span = self.steps.saturating_sub(self.warmup_steps).max(1) as f64;
+                let progress = ((step - self.warmup_steps) as f64 / span).min(1.0);
+                self.lr * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn warmup_rises_linearly_then_holds() {
+        let c = TrainConfig {
+            warmup_steps: 4,
+            lr: 1.0,
+            ..TrainConfig::default()
+        };
+        let lrs: Vec<f64> = (0..6).map(|s| c.lr_at(s)).collect();
+        assert_eq!(lrs, vec![0.25, 0.5, 0.75, 1.0, 1.0, 1.0]);
+    }
+
+    #[test]
+    fn cosine_ends_at_zero() {
+        let c = TrainConfig {
+            warmup_steps: 0,
+            steps: 10,
+            lr: 1.0,
+            schedule: Schedule::Cosine,
+            ..TrainConfig::default()
+        };
+        assert!((c.lr_at(0) - 1.0).abs() < 1e-12);
+        assert!((c.lr_at(5) - 0.5).abs() < 1e-12);
+        assert!(c.lr_at(10).abs() < 1e-12);
+    }
+
+    #[test]
+    fn methods_hide_what_they_should() {
+        let mut c = ModelConfig::new(Preset::Tiny, 3, 2, 1, HeadKind::Gaussian);
+        c.use_prev_action = Method::Bc.sees_prev_action();
+        c.use_rtg = Method::Bc.sees_rtg();
+        assert_eq!(input_mask(&c), vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0]);
+        c.use_prev_action = Method::BcAction.sees_prev_action();
+        c.use_rtg = Method::BcAction.sees_rtg();
+        assert_eq!(input_mask(&c), vec![1.0, 1.0, 1.0, 1.0, 1.0, 0.0]);
+    }
+
+    #[test]
+    fn heads_must_divide_width() {
+        let mut c = ModelConfig::new(Preset::Small, 19, 7, 20, HeadKind::Gmm);
+        assert!(c.validate().is_ok());
+        c.heads = 7;
+        assert!(c.validate().is_err());
+    }
+}

@@ -1,0 +1,571 @@
+//! The training loop: plan the data, build (or restore) the model, step AdamW, log, checkpoint.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use dtpipe_core::percentiles_0_to_100;
+use dtpipe_dataset::{MANIFEST_FILE, Manifest, sha256_file};
+use indicatif::{ProgressBar, ProgressStyle};
+use tch::{Device, Kind, Tensor, nn};
+
+use crate::config::{
+    HeadKind, Method, ModelConfig, Normalization, Preset, TrainConfig, input_mask,
+};
+use crate::data::{Batch, DataPlan, EpisodeFilter, Loader, derive_seed, load_valid};
+use crate::model::DecisionTransformer;
+use crate::optim::AdamW;
+use crate::plot::plot_losses;
+use crate::run::{
+    CHECKPOINT_DIR, CONFIG_FILE, DataInfo, MetricsLog, MetricsRow, PLOT_FILE, RUN_FORMAT,
+    RUN_FORMAT_VERSION, RunConfig, TrainerState, checkpoint_path, load_model_weights,
+    load_trainer_state, read_checkpoint, read_metrics, save_checkpoint,
+};
+
+/// Floor on the per-dimension std used for normalization (constant dims, e.g. a fixed gripper).
+pub const STD_FLOOR: f32 = 1e-3;
+const SEED_DROPOUT: u64 = 4;
+
+/// Model choices that are not fixed by the method and preset.
+#[derive(Debug, Clone, Default)]
+pub struct ModelOverrides {
+    pub head: Option<HeadKind>,
+    pub heads: Option<usize>,
+    pub modes: Option<usize>,
+    pub dropout: Option<f64>,
+}
+
+/// One `dtpipe train` invocation.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    pub data: PathBuf,
+    pub out: PathBuf,
+    pub method: Method,
+    pub preset: Preset,
+    /// K for the DT; the baselines use 1.
+    pub context: usize,
+    pub model: ModelOverrides,
+    pub train: TrainConfig,
+    pub device: Device,
+    pub threads: usize,
+    /// Continue the run in `out` from its last checkpoint; `train.steps` may extend it.
+    pub resume: bool,
+    /// Replace an existing run directory.
+    pub overwrite: bool,
+    pub progress: bool,
+    /// Set (e.g. by a Ctrl-C handler) to stop after the current step with a checkpoint.
+    pub stop: Option<Arc<AtomicBool>>,
+}
+
+/// How a run ended.
+#[derive(Debug, Clone)]
+pub struct TrainReport {
+    pub run: PathBuf,
+    pub step: u64,
+    pub last_train_loss: f64,
+    pub best_val_loss: f64,
+    pub interrupted: bool,
+    pub data_wait: f64,
+    pub samples_per_s: f64,
+}
+
+fn device_name(device: Device) -> String {
+    match device {
+        Device::Cpu => "cpu".into(),
+        Device::Cuda(i) => format!("cuda:{i}"),
+        other => format!("{other:?}"),
+    }
+}
+
+/// The model's normalization from the manifest's training-split statistics.
+pub fn normalization_from(manifest: &Manifest, config: &ModelConfig) -> Normalization {
+    let s = &manifest.stats;
+    let mean: Vec<f32> = s
+        .obs
+        .mean
+        .iter()
+        .chain(&s.action.mean)
+        .chain(&s.rtg.mean)
+        .map(|&m| m as f32)
+        .collect();
+    let std: Vec<f32> = s
+        .obs
+        .std
+        .iter()
+        .chain(&s.action.std)
+        .chain(&s.rtg.std)
+        .map(|&v| (v as f32).max(STD_FLOOR))
+        .collect();
+    Normalization {
+        mean,
+        std,
+        std_floor: STD_FLOOR,
+        input_mask: input_mask(config),
+    }
+}
+
+fn tensors(
+    batch: &Batch,
+    k: usize,
+    d: usize,
+    a: usize,
+    device: Device,
+) -> (Tensor, Tensor, Tensor) {
+    let b = batch.rows as i64;
+    let (k, d, a) = (k as i64, d as i64, a as i64);
+    (
+        Tensor::from_slice(&batch.tokens)
+            .view([b, k, d])
+            .to_device(device),
+        Tensor::from_slice(&batch.actions)
+            .view([b, k, a])
+            .to_device(device),
+        Tensor::from_slice(&batch.pad_mask)
+            .view([b, k])
+            .to_device(device),
+    )
+}
+
+/// Mean loss over every valid position of `valid`, in eval mode.
+fn validation_loss(
+    model: &DecisionTransformer,
+    valid: &Batch,
+    batch: usize,
+    device: Device,
+) -> Option<f64> {
+    if valid.rows == 0 {
+        return None;
+    }
+    let c = &model.config;
+    let (k, d, a) = (c.context, c.token_dim, c.action_dim);
+    let (tokens, actions, pad) = tensors(valid, k, d, a, device);
+    tch::no_grad(|| {
+        let (mut sum, mut count) = (0.0, 0.0);
+        let mut start = 0i64;
+        while start < valid.rows as i64 {
+            let n = (batch as i64).min(valid.rows as i64 - start);
+            let (t, ac, p) = (
+                tokens.narrow(0, start, n),
+                actions.narrow(0, start, n),
+                pad.narrow(0, start, n),
+            );
+            let out = model.forward(&t, &p, false);
+            let w = p.logical_not().to_kind(Kind::Float);
+            sum += (out.per_position_loss(&ac) * &w)
+                .sum(Kind::Double)
+                .double_value(&[]);
+            count += w.sum(Kind::Double).double_value(&[]);
+            start += n;
+        }
+        Some(sum / count)
+    })
+}
+
+/// The run's config for a fresh run (checks the data against the model).
+fn fresh_config(
+    opts: &TrainOptions,
+    manifest: &Manifest,
+    plan: &DataPlan,
+    manifest_sha256: String,
+) -> Result<RunConfig> {
+    let context = opts.method.fixed_context().unwrap_or(opts.context);
+    let head = opts.model.head.unwrap_or(opts.method.default_head());
+    let mut model = ModelConfig::new(
+        opts.preset,
+        manifest.obs_dim,
+        manifest.action_dim,
+        context,
+        head,
+    );
+    model.use_prev_action = opts.method.sees_prev_action();
+    model.use_rtg = opts.method.sees_rtg();
+    if let Some(h) = opts.model.heads {
+        model.heads = h;
+    }
+    if let Some(m) = opts.model.modes {
+        model.modes = m;
+    }
+    if let Some(p) = opts.model.dropout {
+        model.dropout_embedding = p;
+        model.dropout_ff = p;
+        model.dropout_qkv = p;
+    }
+    model.validate()?;
+    let normalization = normalization_from(manifest, &model);
+    let env_args = manifest
+        .inputs
+        .iter()
+        .map(|i| (i.tag.clone(), i.env_args.clone()))
+        .collect();
+    Ok(RunConfig {
+        format: RUN_FORMAT.into(),
+        format_version: RUN_FORMAT_VERSION,
+        dtpipe_version: env!("CARGO_PKG_VERSION").into(),
+        method: opts.method,
+        model,
+        normalization,
+        train: opts.train.clone(),
+        data: DataInfo {
+            dir: opts.data.display().to_string(),
+            manifest_sha256,
+            obs_keys: manifest.obs_keys.clone(),
+            obs_dim: manifest.obs_dim,
+            action_dim: manifest.action_dim,
+            token_dim: manifest.token_dim,
+            context,
+            train_windows: plan.train_rows,
+            valid_windows: plan.valid_rows,
+            train_episodes: plan.train_episodes,
+            valid_episodes: plan.valid_episodes,
+            split_rule: plan.split_rule.clone(),
+            filter_threshold: plan.filter_threshold,
+            reward: manifest.reward.clone(),
+            env_args,
+        },
+        target_returns: percentiles_0_to_100(&plan.train_returns),
+        device: device_name(opts.device),
+        threads: opts.threads,
+    })
+}
+
+fn episode_filter(method: Method, train: &TrainConfig) -> EpisodeFilter {
+    match method {
+        Method::FilteredBc => EpisodeFilter::TopFraction(train.filter_top),
+        _ => EpisodeFilter::All,
+    }
+}
+
+/// Builds the model for `config` on `device` with its parameters seeded by `seed`.
+pub fn build_model(
+    config: &RunConfig,
+    device: Device,
+) -> Result<(nn::VarStore, DecisionTransformer)> {
+    tch::manual_seed(derive_seed(&[config.train.seed]) as i64);
+    let vs = nn::VarStore::new(device);
+    let model = DecisionTransformer::new(&vs.root(), &config.model, &config.normalization)?;
+    Ok((vs, model))
+}
+
+/// Loads a run's model from one of its checkpoints (`last`, `best`, or a path).
+pub fn load_run_model(
+    run: &Path,
+    checkpoint: &str,
+    device: Device,
+) -> Result<(RunConfig, nn::VarStore, DecisionTransformer)> {
+    let config = RunConfig::load(run)?;
+    let path = match checkpoint {
+        "last" | "best" => checkpoint_path(run, checkpoint),
+        other => PathBuf::from(other),
+    };
+    let (mut vs, model) = build_model(&config, device)?;
+    let tensors = read_checkpoint(&path)?;
+    load_model_weights(&mut vs, &tensors, &path)?;
+    Ok((config, vs, model))
+}
+
+fn check_data_matches(
+    config: &RunConfig,
+    manifest: &Manifest,
+    sha: &str,
+    data: &Path,
+) -> Result<()> {
+    if config.data.manifest_sha256 != sha {
+        bail!(
+            "{}: its manifest (sha256 {}) is not the one this run was trained on ({}); resume \
+             with the same dataset or start a new run",
+            data.join(MANIFEST_FILE).display(),
+            &sha[..12.min(sha.len())],
+            &config.data.manifest_sha256[..12.min(config.data.manifest_sha256.len())]
+        );
+    }
+    if config.data.token_dim != manifest.token_dim {
+        bail!(
+            "dataset tokens are {} wide, the run's {}",
+            manifest.token_dim,
+            config.data.token_dim
+        );
+    }
+    Ok(())
+}
+
+/// Trains (or resumes) a run as `opts` says.
+pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
+    opts.train.validate()?;
+    if opts.threads > 0 {
+        tch::set_num_threads(opts.threads as i32);
+    }
+    if let Device::Cuda(_) = opts.device
+        && !tch::Cuda::is_available()
+    {
+        bail!("--device cuda: this libtorch has no CUDA device (a CPU-only build, or no GPU)");
+    }
+    let manifest = Manifest::load(&opts.data)?;
+    let manifest_sha = sha256_file(&opts.data.join(MANIFEST_FILE))
+        .with_context(|| format!("cannot hash {}", opts.data.join(MANIFEST_FILE).display()))?;
+    let run = &opts.out;
+    let config_exists = run.join(CONFIG_FILE).exists();
+
+    let (config, resume_from, plan) = if opts.resume {
+        if !config_exists {
+            bail!(
+                "--resume: {} holds no run ({} is missing)",
+                run.display(),
+                CONFIG_FILE
+            );
+        }
+        let mut config = RunConfig::load(run)?;
+        check_data_matches(&config, &manifest, &manifest_sha, &opts.data)?;
+        // A longer schedule is the one thing a resume may change.
+        config.train.steps = opts.train.steps;
+        let last = checkpoint_path(run, "last");
+        if !last.exists() {
+            bail!("--resume: {} has no checkpoint yet", last.display());
+        }
+        let plan = DataPlan::new(
+            &opts.data,
+            &manifest,
+            config.model.context,
+            config.train.seed,
+            episode_filter(config.method, &config.train),
+        )?;
+        (config, Some(last), plan)
+    } else {
+        if run.exists() && std::fs::read_dir(run)?.next().is_some() {
+            if !opts.overwrite {
+                bail!(
+                    "{} exists and is not empty; pass --resume to continue it or --overwrite \
+                     to start over",
+                    run.display()
+                );
+            }
+            if !config_exists {
+                bail!(
+                    "--overwrite: {} is not a dtpipe run directory (no {CONFIG_FILE}); \
+                     refusing to delete it",
+                    run.display()
+                );
+            }
+            std::fs::remove_dir_all(run)
+                .with_context(|| format!("cannot remove {}", run.display()))?;
+        }
+        let context = opts.method.fixed_context().unwrap_or(opts.context);
+        let plan = DataPlan::new(
+            &opts.data,
+            &manifest,
+            context,
+            opts.train.seed,
+            episode_filter(opts.method, &opts.train),
+        )?;
+        let config = fresh_config(opts, &manifest, &plan, manifest_sha.clone())?;
+        (config, None, plan)
+    };
+
+    let train_cfg = config.train.clone();
+    let k = config.model.context;
+    let plan = Arc::new(plan);
+    let valid = load_valid(&plan, train_cfg.max_valid_windows)?;
+
+    let (mut vs, model) = build_model(&config, opts.device)?;
+    let mut optimizer = AdamW::new(
+        &vs,
+        train_cfg.beta1,
+        train_cfg.beta2,
+        train_cfg.eps,
+        train_cfg.weight_decay,
+    );
+    let mut state = TrainerState {
+        step: 0,
+        best_val_loss: f64::INFINITY,
+    };
+    std::fs::create_dir_all(run.join(CHECKPOINT_DIR))
+        .with_context(|| format!("cannot create {}", run.display()))?;
+    if let Some(path) = &resume_from {
+        let tensors = read_checkpoint(path)?;
+        load_model_weights(&mut vs, &tensors, path)?;
+        optimizer.load_state(&tensors)?;
+        state = load_trainer_state(&tensors, path)?;
+        tracing::info!("resuming {} at step {}", run.display(), state.step);
+    }
+    config.save(run)?;
+    let mut metrics = MetricsLog::open(run, state.step)?;
+    tracing::info!(
+        "{} {:?} K={k} head={}: {} training windows ({} episodes), {} held out ({} episodes; {})",
+        config.method.name(),
+        opts.preset,
+        config.model.head.name(),
+        plan.train_rows,
+        plan.train_episodes,
+        plan.valid_rows,
+        plan.valid_episodes,
+        plan.split_rule
+    );
+
+    let loader = Loader::start(
+        plan.clone(),
+        train_cfg.batch,
+        train_cfg.shuffle_buffer,
+        train_cfg.prefetch,
+        train_cfg.seed,
+        state.step * train_cfg.batch as u64,
+    )?;
+    let progress = if opts.progress {
+        let bar = ProgressBar::new(train_cfg.steps);
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps {msg} (eta {eta})",
+            )
+            .expect("static template"),
+        );
+        bar.set_position(state.step);
+        bar
+    } else {
+        ProgressBar::hidden()
+    };
+
+    let (d, a) = (config.model.token_dim, config.model.action_dim);
+    let device = opts.device;
+    let mut interval = Interval::default();
+    let mut last_train_loss = f64::NAN;
+    let mut last_samples_per_s = 0.0;
+    let mut total_wait = 0.0;
+    let mut total_time = 0.0;
+    let mut interrupted = false;
+
+    while state.step < train_cfg.steps {
+        let t0 = Instant::now();
+        let batch = loader.next_batch()?;
+        let waited = t0.elapsed().as_secs_f64();
+        let (tokens, actions, pad) = tensors(&batch, k, d, a, device);
+        let lr = train_cfg.lr_at(state.step);
+        // Dropout draws from libtorch's global generator; seeding it per step makes a resumed
+        // run draw what the uninterrupted run would have.
+        tch::manual_seed(derive_seed(&[train_cfg.seed, SEED_DROPOUT, state.step]) as i64);
+        optimizer.zero_grad();
+        let loss = model.forward(&tokens, &pad, true).loss(&actions, &pad);
+        loss.backward();
+        let grad_norm = optimizer.clip_grad_norm(train_cfg.grad_clip);
+        optimizer.step(lr);
+        let loss_value = loss.double_value(&[]);
+        if !loss_value.is_finite() {
+            bail!(
+                "training loss is {loss_value} at step {} (lr {lr:.2e}); the last checkpoint \
+                 is intact",
+                state.step + 1
+            );
+        }
+        state.step += 1;
+        let elapsed = t0.elapsed().as_secs_f64();
+        interval.add(loss_value, grad_norm, batch.rows, waited, elapsed);
+        total_wait += waited;
+        total_time += elapsed;
+
+        let stop_now = opts
+            .stop
+            .as_ref()
+            .is_some_and(|s| s.load(Ordering::Relaxed));
+        let end = state.step == train_cfg.steps || stop_now;
+        let mut val_loss = None;
+        if state.step.is_multiple_of(train_cfg.eval_every) || end {
+            val_loss = validation_loss(&model, &valid, train_cfg.batch, device);
+            if let Some(v) = val_loss
+                && v < state.best_val_loss
+            {
+                state.best_val_loss = v;
+                save_checkpoint(&checkpoint_path(run, "best"), &vs, &optimizer, state)?;
+            }
+        }
+        if state.step.is_multiple_of(train_cfg.log_every) || end || val_loss.is_some() {
+            let row = interval.row(state.step, lr, val_loss);
+            last_train_loss = row.train_loss;
+            last_samples_per_s = row.samples_per_s;
+            metrics.append(&row)?;
+            progress.set_message(format!(
+                "loss {:.4}{} · {:.0} samples/s",
+                row.train_loss,
+                val_loss
+                    .map(|v| format!(" (val {v:.4})"))
+                    .unwrap_or_default(),
+                row.samples_per_s
+            ));
+            interval = Interval::default();
+        }
+        if state.step.is_multiple_of(train_cfg.checkpoint_every) || end {
+            save_checkpoint(&checkpoint_path(run, "last"), &vs, &optimizer, state)?;
+            let rows = read_metrics(run)?;
+            plot_losses(
+                &rows,
+                &run.join(PLOT_FILE),
+                &format!(
+                    "{} K={k} ({})",
+                    config.method.name(),
+                    config.model.head.name()
+                ),
+            )?;
+        }
+        progress.set_position(state.step);
+        if stop_now {
+            interrupted = true;
+            break;
+        }
+    }
+    progress.finish_and_clear();
+    drop(loader);
+    Ok(TrainReport {
+        run: run.clone(),
+        step: state.step,
+        last_train_loss,
+        best_val_loss: state.best_val_loss,
+        interrupted,
+        data_wait: if total_time > 0.0 {
+            total_wait / total_time
+        } else {
+            0.0
+        },
+        samples_per_s: last_samples_per_s,
+    })
+}
+
+/// Sums since the last metrics row.
+#[derive(Debug, Default)]
+struct Interval {
+    steps: u64,
+    loss: f64,
+    grad_norm: f64,
+    samples: usize,
+    wait: f64,
+    time: f64,
+}
+
+impl Interval {
+    fn add(&mut self, loss: f64, grad_norm: f64, samples: usize, wait: f64, time: f64) {
+        self.steps += 1;
+        self.loss += loss;
+        self.grad_norm += grad_norm;
+        self.samples += samples;
+        self.wait += wait;
+        self.time += time;
+    }
+
+    fn row(&self, step: u64, lr: f64, val_loss: Option<f64>) -> MetricsRow {
+        let n = self.steps.max(1) as f64;
+        MetricsRow {
+            step,
+            train_loss: self.loss / n,
+            val_loss,
+            lr,
+            grad_norm: self.grad_norm / n,
+            samples_per_s: if self.time > 0.0 {
+                self.samples as f64 / self.time
+            } else {
+                0.0
+            },
+            data_wait: if self.time > 0.0 {
+                self.wait / self.time
+            } else {
+                0.0
+            },
+        }
+    }
+}
