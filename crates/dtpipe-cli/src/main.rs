@@ -5,6 +5,7 @@ mod collect;
 mod inspect;
 mod preprocess;
 mod synth;
+mod train;
 
 use std::process::ExitCode;
 
@@ -34,6 +35,8 @@ enum Command {
     /// Scripted robosuite demonstrations in robomimic's HDF5 layout (ph / mh / mg tiers), or
     /// with --replay, the one-step physical replay check of such a file.
     Collect(collect::Args),
+    /// Train a Decision Transformer (or a BC baseline) on a preprocessed dataset.
+    Train(Box<train::Args>),
 }
 
 /// A quality tier on the command line (`--tier ph|mh|mg`).
@@ -69,6 +72,7 @@ fn main() -> ExitCode {
         Command::Inspect(args) => inspect::run(args),
         Command::Synth(args) => synth::run(args),
         Command::Collect(args) => collect::run(args),
+        Command::Train(args) => train::run(*args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

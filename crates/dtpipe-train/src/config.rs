@@ -306,7 +306,7 @@ impl TrainConfig {
         if self.steps == 0 || self.batch == 0 {
             bail!("steps and batch must be positive");
         }
-        if !(self.lr > 0.0) {
+        if self.lr.is_nan() || self.lr <= 0.0 {
             bail!("lr must be positive");
         }
         if self.log_every == 0 || self.eval_every == 0 || self.checkpoint_every == 0 {

@@ -132,15 +132,22 @@ impl DataPlan {
             let bytes = std::fs::metadata(&path)
                 .with_context(|| format!("{}: listed in the manifest but missing", path.display()))?
                 .len();
+            if bytes != shard.bytes {
+                bail!(
+                    "{}: {bytes} bytes, the manifest says {} (the dataset changed after \
+                     preprocess?)",
+                    path.display(),
+                    shard.bytes
+                );
+            }
             let rows = row_group_rows(&path)?;
             let total: usize = rows.iter().sum();
-            if bytes != shard.bytes || total as u64 != shard.rows {
+            if total as u64 != shard.rows {
                 bail!(
-                    "{}: {total} rows / {bytes} bytes, the manifest says {} rows / {} bytes \
-                     (the dataset changed after preprocess?)",
+                    "{}: {total} rows, the manifest says {} (the dataset changed after \
+                     preprocess?)",
                     path.display(),
-                    shard.rows,
-                    shard.bytes
+                    shard.rows
                 );
             }
             for (index, &n) in rows.iter().enumerate() {

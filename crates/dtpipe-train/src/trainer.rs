@@ -48,6 +48,8 @@ pub struct TrainOptions {
     pub context: usize,
     pub model: ModelOverrides,
     pub train: TrainConfig,
+    /// Passes over the training windows; replaces `train.steps` when set (fresh runs only).
+    pub epochs: Option<f64>,
     pub device: Device,
     pub threads: usize,
     /// Continue the run in `out` from its last checkpoint; `train.steps` may extend it.
@@ -221,7 +223,7 @@ fn fresh_config(
             valid_episodes: plan.valid_episodes,
             split_rule: plan.split_rule.clone(),
             filter_threshold: plan.filter_threshold,
-            reward: manifest.reward.clone(),
+            reward: manifest.reward,
             env_args,
         },
         target_returns: percentiles_0_to_100(&plan.train_returns),
@@ -290,8 +292,15 @@ fn check_data_matches(
     Ok(())
 }
 
+/// libtorch's random generator is one per process: runs in one process take turns, or their
+/// initializations and dropout masks would interleave and neither would be reproducible.
+static ONE_RUN_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// Trains (or resumes) a run as `opts` says.
 pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
+    let _turn = ONE_RUN_AT_A_TIME
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     opts.train.validate()?;
     if opts.threads > 0 {
         tch::set_num_threads(opts.threads as i32);
@@ -358,7 +367,12 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
             opts.train.seed,
             episode_filter(opts.method, &opts.train),
         )?;
-        let config = fresh_config(opts, &manifest, &plan, manifest_sha.clone())?;
+        let mut config = fresh_config(opts, &manifest, &plan, manifest_sha.clone())?;
+        if let Some(epochs) = opts.epochs {
+            anyhow::ensure!(epochs > 0.0, "--epochs must be positive");
+            let batch = config.train.batch as f64;
+            config.train.steps = ((epochs * plan.train_rows as f64) / batch).ceil().max(1.0) as u64;
+        }
         (config, None, plan)
     };
 

@@ -1,0 +1,371 @@
+//! `dtpipe train`: flags (over an optional TOML file) → `dtpipe_train::train`.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, Result, bail};
+use clap::ValueEnum;
+use dtpipe_train::config::{HeadKind, Method, Preset, Schedule, TrainConfig};
+use dtpipe_train::{ModelOverrides, RunConfig, TrainOptions};
+use serde::Deserialize;
+use tch::Device;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// A dataset directory written by `dtpipe preprocess`.
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// The run directory to create (or continue, with --resume).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// A TOML file with any of these options (flags given here win), e.g. pipelines/*.toml.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// dt, or a baseline: bc (K=1, no RTG, no previous action), bc-action, filtered-bc, rcbc.
+    #[arg(long, value_enum)]
+    method: Option<MethodArg>,
+    /// Context length K (the DT; baselines use 1). The dataset needs windows for it.
+    #[arg(long)]
+    context: Option<usize>,
+    /// Model size: tiny (tests), small (d=200, 3 layers), large (d=512, 4 layers).
+    #[arg(long, value_enum)]
+    preset: Option<PresetArg>,
+    /// Policy head (default: gmm for dt/rcbc, gaussian for the BC baselines).
+    #[arg(long, value_enum)]
+    head: Option<HeadArg>,
+    /// Attention heads (must divide the model width).
+    #[arg(long)]
+    heads: Option<usize>,
+    /// GMM modes.
+    #[arg(long)]
+    modes: Option<usize>,
+    /// Dropout on the embedding, FF and QKV (default 0.05).
+    #[arg(long)]
+    dropout: Option<f64>,
+    /// Optimizer steps (default 10000).
+    #[arg(long, conflicts_with = "epochs")]
+    steps: Option<u64>,
+    /// Passes over the training windows, instead of --steps.
+    #[arg(long)]
+    epochs: Option<f64>,
+    #[arg(long)]
+    batch: Option<usize>,
+    #[arg(long)]
+    lr: Option<f64>,
+    #[arg(long)]
+    weight_decay: Option<f64>,
+    /// Linear warmup from ~0 over this many steps.
+    #[arg(long)]
+    warmup_steps: Option<u64>,
+    /// After warmup: constant or cosine (to zero at the last step).
+    #[arg(long, value_enum)]
+    schedule: Option<ScheduleArg>,
+    /// Global gradient-norm clip.
+    #[arg(long)]
+    grad_clip: Option<f64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Write a metrics row every N steps.
+    #[arg(long)]
+    log_every: Option<u64>,
+    /// Validation loss every N steps.
+    #[arg(long)]
+    eval_every: Option<u64>,
+    /// Save the `last` checkpoint every N steps.
+    #[arg(long)]
+    checkpoint_every: Option<u64>,
+    /// Rows in the loader's shuffle buffer.
+    #[arg(long)]
+    shuffle_buffer: Option<usize>,
+    /// filtered-bc: the fraction of training episodes kept, best returns first (default 0.1).
+    #[arg(long)]
+    filter_top: Option<f64>,
+    /// cpu, cuda or cuda:N.
+    #[arg(long)]
+    device: Option<String>,
+    /// Intra-op threads for libtorch (default: see README "Training speed").
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Continue the run in --out from its last checkpoint (optimizer state included); only
+    /// --steps may change.
+    #[arg(long)]
+    resume: bool,
+    /// Replace an existing run directory in --out.
+    #[arg(long)]
+    overwrite: bool,
+}
+
+/// The TOML form of the same options (kebab-case or snake_case keys).
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+struct FileArgs {
+    #[serde(alias = "data_dir")]
+    data: Option<PathBuf>,
+    out: Option<PathBuf>,
+    method: Option<Method>,
+    context: Option<usize>,
+    preset: Option<Preset>,
+    head: Option<HeadKind>,
+    heads: Option<usize>,
+    modes: Option<usize>,
+    dropout: Option<f64>,
+    steps: Option<u64>,
+    epochs: Option<f64>,
+    batch: Option<usize>,
+    lr: Option<f64>,
+    #[serde(alias = "weight_decay")]
+    weight_decay: Option<f64>,
+    #[serde(alias = "warmup_steps")]
+    warmup_steps: Option<u64>,
+    schedule: Option<Schedule>,
+    #[serde(alias = "grad_clip")]
+    grad_clip: Option<f64>,
+    seed: Option<u64>,
+    #[serde(alias = "log_every")]
+    log_every: Option<u64>,
+    #[serde(alias = "eval_every")]
+    eval_every: Option<u64>,
+    #[serde(alias = "checkpoint_every")]
+    checkpoint_every: Option<u64>,
+    #[serde(alias = "shuffle_buffer")]
+    shuffle_buffer: Option<usize>,
+    #[serde(alias = "filter_top")]
+    filter_top: Option<f64>,
+    device: Option<String>,
+    threads: Option<usize>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum MethodArg {
+    Dt,
+    Bc,
+    BcAction,
+    FilteredBc,
+    Rcbc,
+}
+
+impl From<MethodArg> for Method {
+    fn from(m: MethodArg) -> Self {
+        match m {
+            MethodArg::Dt => Method::Dt,
+            MethodArg::Bc => Method::Bc,
+            MethodArg::BcAction => Method::BcAction,
+            MethodArg::FilteredBc => Method::FilteredBc,
+            MethodArg::Rcbc => Method::Rcbc,
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum PresetArg {
+    Tiny,
+    Small,
+    Large,
+}
+
+impl From<PresetArg> for Preset {
+    fn from(p: PresetArg) -> Self {
+        match p {
+            PresetArg::Tiny => Preset::Tiny,
+            PresetArg::Small => Preset::Small,
+            PresetArg::Large => Preset::Large,
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum HeadArg {
+    Gmm,
+    Gaussian,
+    Deterministic,
+}
+
+impl From<HeadArg> for HeadKind {
+    fn from(h: HeadArg) -> Self {
+        match h {
+            HeadArg::Gmm => HeadKind::Gmm,
+            HeadArg::Gaussian => HeadKind::Gaussian,
+            HeadArg::Deterministic => HeadKind::Deterministic,
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ScheduleArg {
+    Constant,
+    Cosine,
+}
+
+impl From<ScheduleArg> for Schedule {
+    fn from(s: ScheduleArg) -> Self {
+        match s {
+            ScheduleArg::Constant => Schedule::Constant,
+            ScheduleArg::Cosine => Schedule::Cosine,
+        }
+    }
+}
+
+fn read_file(path: &Path) -> Result<FileArgs> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("{}: not a valid train config", path.display()))
+}
+
+fn parse_device(name: &str) -> Result<Device> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" => Ok(Device::Cuda(0)),
+        other => match other.strip_prefix("cuda:").map(str::parse::<usize>) {
+            Some(Ok(i)) => Ok(Device::Cuda(i)),
+            _ => bail!("--device {other}: expected cpu, cuda or cuda:N"),
+        },
+    }
+}
+
+/// Intra-op threads when not given: see the README's training benchmark for why.
+fn default_threads() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let file = match &args.config {
+        Some(path) => read_file(path)?,
+        None => FileArgs::default(),
+    };
+    let data = args
+        .data
+        .or(file.data)
+        .context("--data is required (or `data` in --config)")?;
+    let out = args
+        .out
+        .or(file.out)
+        .context("--out is required (or `out` in --config)")?;
+
+    let train = if args.resume {
+        // A resumed run keeps its schedule; only a new --steps extends it.
+        let mut saved = RunConfig::load(&out)
+            .with_context(|| format!("--resume: {} is not a run directory", out.display()))?
+            .train;
+        if let Some(steps) = args.steps.or(file.steps) {
+            saved.steps = steps;
+        }
+        saved
+    } else {
+        let d = TrainConfig::default();
+        TrainConfig {
+            steps: args.steps.or(file.steps).unwrap_or(d.steps),
+            batch: args.batch.or(file.batch).unwrap_or(d.batch),
+            lr: args.lr.or(file.lr).unwrap_or(d.lr),
+            weight_decay: args
+                .weight_decay
+                .or(file.weight_decay)
+                .unwrap_or(d.weight_decay),
+            warmup_steps: args
+                .warmup_steps
+                .or(file.warmup_steps)
+                .unwrap_or(d.warmup_steps),
+            schedule: args
+                .schedule
+                .map(Schedule::from)
+                .or(file.schedule)
+                .unwrap_or(d.schedule),
+            grad_clip: args.grad_clip.or(file.grad_clip).unwrap_or(d.grad_clip),
+            seed: args.seed.or(file.seed).unwrap_or(d.seed),
+            log_every: args.log_every.or(file.log_every).unwrap_or(d.log_every),
+            eval_every: args.eval_every.or(file.eval_every).unwrap_or(d.eval_every),
+            checkpoint_every: args
+                .checkpoint_every
+                .or(file.checkpoint_every)
+                .unwrap_or(d.checkpoint_every),
+            shuffle_buffer: args
+                .shuffle_buffer
+                .or(file.shuffle_buffer)
+                .unwrap_or(d.shuffle_buffer),
+            filter_top: args.filter_top.or(file.filter_top).unwrap_or(d.filter_top),
+            ..d
+        }
+    };
+    let epochs = if args.steps.is_some() {
+        None
+    } else {
+        args.epochs.or(file.epochs)
+    };
+    let device = parse_device(
+        args.device
+            .as_deref()
+            .or(file.device.as_deref())
+            .unwrap_or("cpu"),
+    )?;
+    let threads = args
+        .threads
+        .or(file.threads)
+        .unwrap_or_else(default_threads);
+
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || {
+            if stop.swap(true, Ordering::SeqCst) {
+                eprintln!("\nsecond interrupt: exiting without a checkpoint");
+                std::process::exit(130);
+            }
+            eprintln!("\ninterrupt: saving a checkpoint after this step (again to quit now)");
+        })
+        .context("cannot install the Ctrl-C handler")?;
+    }
+
+    let opts = TrainOptions {
+        data,
+        out,
+        method: args
+            .method
+            .map(Method::from)
+            .or(file.method)
+            .unwrap_or(Method::Dt),
+        preset: args
+            .preset
+            .map(Preset::from)
+            .or(file.preset)
+            .unwrap_or(Preset::Small),
+        context: args.context.or(file.context).unwrap_or(20),
+        model: ModelOverrides {
+            head: args.head.map(HeadKind::from).or(file.head),
+            heads: args.heads.or(file.heads),
+            modes: args.modes.or(file.modes),
+            dropout: args.dropout.or(file.dropout),
+        },
+        train,
+        epochs,
+        device,
+        threads,
+        resume: args.resume,
+        overwrite: args.overwrite,
+        progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        stop: Some(stop),
+    };
+    let report = dtpipe_train::train(&opts)?;
+    println!(
+        "{}: step {}, train loss {:.4}, best validation loss {:.4}, {:.0} samples/s, {:.1}% of \
+         step time waiting for data",
+        report.run.display(),
+        report.step,
+        report.last_train_loss,
+        report.best_val_loss,
+        report.samples_per_s,
+        100.0 * report.data_wait
+    );
+    if report.interrupted {
+        eprintln!(
+            "interrupted at step {}: checkpoint saved; continue with `dtpipe train --out {} \
+             --data {} --resume`",
+            report.step,
+            report.run.display(),
+            opts.data.display()
+        );
+        std::process::exit(130);
+    }
+    Ok(())
+}

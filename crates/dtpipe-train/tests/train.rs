@@ -1,0 +1,320 @@
+//! Training end to end on toy datasets: the loss falls, runs are reproducible, resume is exact,
+//! every baseline trains, and bad data is refused with a clear error.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use dtpipe_train::config::{HeadKind, Method, Preset, TrainConfig};
+use dtpipe_train::run::{self, RunConfig, read_metrics};
+use dtpipe_train::{ModelOverrides, TrainOptions, load_run_model, train};
+use tch::{Device, Kind, Tensor};
+
+fn options(data: &Path, out: PathBuf, method: Method, context: usize, steps: u64) -> TrainOptions {
+    TrainOptions {
+        data: data.to_path_buf(),
+        out,
+        method,
+        preset: Preset::Tiny,
+        context,
+        model: ModelOverrides::default(),
+        train: TrainConfig {
+            steps,
+            batch: 32,
+            lr: 3e-3,
+            warmup_steps: 5,
+            log_every: 5,
+            eval_every: 20,
+            checkpoint_every: 10,
+            shuffle_buffer: 128,
+            ..TrainConfig::default()
+        },
+        epochs: None,
+        device: Device::Cpu,
+        threads: 1,
+        resume: false,
+        overwrite: false,
+        progress: false,
+        stop: None,
+    }
+}
+
+fn weights(run: &Path) -> Vec<(String, Vec<f32>)> {
+    let tensors = run::read_checkpoint(&run::checkpoint_path(run, "last")).unwrap();
+    let mut out: Vec<(String, Vec<f32>)> = tensors
+        .into_iter()
+        .filter(|(n, _)| n.starts_with("model.") || n.starts_with("adamw."))
+        .map(|(n, t)| {
+            let v = Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1)).unwrap();
+            (n, v)
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+fn train_losses(run: &Path) -> Vec<(u64, f64)> {
+    read_metrics(run)
+        .unwrap()
+        .iter()
+        .map(|r| (r.step, r.train_loss))
+        .collect()
+}
+
+#[test]
+fn the_loss_falls_on_a_memorizable_dataset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = common::dataset(tmp.path(), 12, 30, &[1, 4], true);
+    let mut opts = options(&data, tmp.path().join("run"), Method::Dt, 4, 150);
+    opts.model.head = Some(HeadKind::Deterministic);
+    opts.model.dropout = Some(0.0);
+    let report = train(&opts).unwrap();
+    assert_eq!(report.step, 150);
+    let losses = train_losses(&opts.out);
+    let first = losses.first().unwrap().1;
+    let last = losses.last().unwrap().1;
+    assert!(last < first * 0.1, "MSE went from {first} to {last}");
+    assert!(report.best_val_loss.is_finite());
+
+    // The run directory is complete and self-describing.
+    let config = RunConfig::load(&opts.out).unwrap();
+    assert_eq!(config.model.context, 4);
+    assert_eq!(config.data.valid_episodes, 3);
+    assert_eq!(config.target_returns.len(), 101);
+    assert_eq!(
+        config.normalization.mean.len(),
+        common::OBS_DIM + common::ACTION_DIM + 1
+    );
+    for f in [
+        "config.json",
+        "metrics.jsonl",
+        "loss.png",
+        "checkpoints/last.safetensors",
+        "checkpoints/best.safetensors",
+    ] {
+        assert!(opts.out.join(f).is_file(), "{f} missing");
+    }
+    let png = std::fs::read(opts.out.join("loss.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let rows = read_metrics(&opts.out).unwrap();
+    assert!(
+        rows.iter()
+            .all(|r| r.step % 5 == 0 && r.lr > 0.0 && r.samples_per_s > 0.0)
+    );
+    assert!(rows.iter().any(|r| r.val_loss.is_some()));
+    // No temporary files are left behind.
+    for entry in walk(&opts.out) {
+        assert!(!entry.contains(".partial"), "left over: {entry}");
+    }
+}
+
+fn walk(dir: &Path) -> Vec<String> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p.display().to_string());
+        }
+    }
+    out
+}
+
+#[test]
+fn same_seed_same_curve_and_resume_is_exact() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = common::dataset(tmp.path(), 8, 20, &[3], false);
+    let straight = options(&data, tmp.path().join("straight"), Method::Dt, 3, 30);
+    train(&straight).unwrap();
+    let again = options(&data, tmp.path().join("again"), Method::Dt, 3, 30);
+    train(&again).unwrap();
+    assert_eq!(train_losses(&straight.out), train_losses(&again.out));
+    assert_eq!(weights(&straight.out), weights(&again.out));
+
+    // 20 steps, stop, then resume to 30: the same curve and the same weights and moments.
+    let split = options(&data, tmp.path().join("split"), Method::Dt, 3, 20);
+    train(&split).unwrap();
+    let mut resumed = options(&data, split.out.clone(), Method::Dt, 3, 30);
+    resumed.resume = true;
+    let report = train(&resumed).unwrap();
+    assert_eq!(report.step, 30);
+    assert_eq!(train_losses(&split.out), train_losses(&straight.out));
+    assert_eq!(weights(&split.out), weights(&straight.out));
+
+    // A different seed gives a different run.
+    let mut other = options(&data, tmp.path().join("other"), Method::Dt, 3, 10);
+    other.train.seed = 1;
+    train(&other).unwrap();
+    assert_ne!(train_losses(&other.out)[0], train_losses(&straight.out)[0]);
+}
+
+#[test]
+fn an_interrupted_run_checkpoints_and_resumes() {
+    use std::sync::Arc;
+    use std::sync::atomic::AtomicBool;
+    let tmp = tempfile::tempdir().unwrap();
+    let data = common::dataset(tmp.path(), 6, 20, &[3], false);
+    let mut opts = options(&data, tmp.path().join("run"), Method::Dt, 3, 1000);
+    // Already set: the run stops after its first step, as after a Ctrl-C.
+    opts.stop = Some(Arc::new(AtomicBool::new(true)));
+    let report = train(&opts).unwrap();
+    assert!(report.interrupted);
+    assert_eq!(report.step, 1);
+    let state = run::load_trainer_state(
+        &run::read_checkpoint(&run::checkpoint_path(&opts.out, "last")).unwrap(),
+        Path::new("last"),
+    )
+    .unwrap();
+    assert_eq!(state.step, 1);
+    let mut resumed = options(&data, opts.out.clone(), Method::Dt, 3, 4);
+    resumed.resume = true;
+    assert_eq!(train(&resumed).unwrap().step, 4);
+}
+
+#[test]
+fn every_baseline_trains() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = common::dataset(tmp.path(), 10, 20, &[1, 3], true);
+    for (method, head) in [
+        (Method::Bc, HeadKind::Gaussian),
+        (Method::BcAction, HeadKind::Gaussian),
+        (Method::FilteredBc, HeadKind::Gaussian),
+        (Method::Rcbc, HeadKind::Gmm),
+        (Method::Dt, HeadKind::Gmm),
+    ] {
+        let out = tmp.path().join(method.name());
+        let opts = options(&data, out.clone(), method, 3, 40);
+        let report = train(&opts).unwrap();
+        let losses = train_losses(&out);
+        assert!(
+            losses.last().unwrap().1 < losses.first().unwrap().1,
+            "{method:?}: {losses:?}"
+        );
+        let config = RunConfig::load(&out).unwrap();
+        assert_eq!(config.model.head, head, "{method:?}");
+        let expected_k = if method == Method::Dt { 3 } else { 1 };
+        assert_eq!(config.model.context, expected_k, "{method:?}");
+        let mask = &config.normalization.input_mask;
+        let (s, a) = (common::OBS_DIM, common::ACTION_DIM);
+        assert_eq!(mask[s] == 1.0, method.sees_prev_action(), "{method:?}");
+        assert_eq!(mask[s + a] == 1.0, method.sees_rtg(), "{method:?}");
+        assert!(report.best_val_loss.is_finite());
+        if method == Method::FilteredBc {
+            // 10% of the 7 training episodes, rounded up: the single best one.
+            assert_eq!(config.data.train_episodes, 1);
+            assert!(config.data.filter_threshold.is_some());
+        }
+    }
+}
+
+#[test]
+fn a_checkpoint_round_trips() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = common::dataset(tmp.path(), 6, 20, &[3], false);
+    let opts = options(&data, tmp.path().join("run"), Method::Dt, 3, 10);
+    train(&opts).unwrap();
+    let (_c1, _vs1, m1) = load_run_model(&opts.out, "last", Device::Cpu).unwrap();
+    let (_c2, _vs2, m2) = load_run_model(&opts.out, "last", Device::Cpu).unwrap();
+    let x = Tensor::randn([2, 3, 6], (Kind::Float, Device::Cpu));
+    let pad = Tensor::zeros([2, 3], (Kind::Bool, Device::Cpu));
+    let a = m1.forward(&x, &pad, false).mode();
+    let b = m2.forward(&x, &pad, false).mode();
+    assert_eq!((a - b).abs().max().double_value(&[]), 0.0);
+    // Weights differ from a fresh initialization: they really came from the checkpoint.
+    let config = RunConfig::load(&opts.out).unwrap();
+    let (_vs, fresh) = dtpipe_train::build_model(&config, Device::Cpu).unwrap();
+    let c = fresh.forward(&x, &pad, false).mode();
+    assert!(
+        (m1.forward(&x, &pad, false).mode() - c)
+            .abs()
+            .max()
+            .double_value(&[])
+            > 0.0
+    );
+}
+
+fn error_of(opts: &TrainOptions) -> String {
+    format!("{:#}", train(opts).expect_err("should fail"))
+}
+
+#[test]
+fn bad_data_and_config_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = common::dataset(tmp.path(), 6, 20, &[1, 3], false);
+
+    // A context the dataset has no windows for.
+    let e = error_of(&options(&data, tmp.path().join("k20"), Method::Dt, 20, 5));
+    assert!(
+        e.contains("no windows for context 20") && e.contains("K = 1, 3"),
+        "{e}"
+    );
+    assert!(
+        !tmp.path().join("k20").exists(),
+        "a refused run left a directory"
+    );
+
+    // Heads that do not divide the width.
+    let mut opts = options(&data, tmp.path().join("heads"), Method::Dt, 3, 5);
+    opts.model.heads = Some(5);
+    let e = error_of(&opts);
+    assert!(e.contains("not divisible by heads 5"), "{e}");
+
+    // An existing run is neither overwritten nor silently continued.
+    let run = tmp.path().join("run");
+    train(&options(&data, run.clone(), Method::Dt, 3, 5)).unwrap();
+    let e = error_of(&options(&data, run.clone(), Method::Dt, 3, 5));
+    assert!(e.contains("--resume") && e.contains("--overwrite"), "{e}");
+
+    // Resuming on another dataset (a different manifest) is refused.
+    let other_dir = tmp.path().join("other");
+    std::fs::create_dir_all(&other_dir).unwrap();
+    let other = common::dataset(&other_dir, 7, 20, &[3], false);
+    let mut resume = options(&other, run.clone(), Method::Dt, 3, 10);
+    resume.resume = true;
+    let e = error_of(&resume);
+    assert!(
+        e.contains("manifest.json") && e.contains("not the one this run was trained on"),
+        "{e}"
+    );
+
+    // A shard that changed after preprocess.
+    let manifest = dtpipe_dataset::Manifest::load(&data).unwrap();
+    let shard = data.join(&manifest.windows(3).unwrap().shards[0].path);
+    let mut bytes = std::fs::read(&shard).unwrap();
+    bytes.extend_from_slice(b"junk");
+    std::fs::write(&shard, bytes).unwrap();
+    let e = error_of(&options(
+        &data,
+        tmp.path().join("changed"),
+        Method::Dt,
+        3,
+        5,
+    ));
+    assert!(
+        e.contains(&shard.display().to_string()) && e.contains("the manifest says"),
+        "{e}"
+    );
+
+    // Not a dataset at all.
+    let e = error_of(&options(
+        tmp.path(),
+        tmp.path().join("none"),
+        Method::Dt,
+        3,
+        5,
+    ));
+    assert!(e.contains("manifest.json"), "{e}");
+}
+
+#[test]
+fn a_dataset_smaller_than_a_batch_still_trains() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = common::dataset(tmp.path(), 2, 5, &[3], false);
+    let mut opts = options(&data, tmp.path().join("run"), Method::Dt, 3, 6);
+    opts.train.batch = 64;
+    let report = train(&opts).unwrap();
+    assert_eq!(report.step, 6);
+    let config = RunConfig::load(&opts.out).unwrap();
+    assert!(config.data.train_windows < 64);
+}
