@@ -369,3 +369,38 @@ pub fn run(args: Args) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_pipeline_configs_parse() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../pipelines");
+        let mut seen = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let file = read_file(&path).unwrap_or_else(|e| panic!("{e:#}"));
+                assert!(
+                    file.data.is_some() && file.out.is_some(),
+                    "{}",
+                    path.display()
+                );
+                seen += 1;
+            }
+        }
+        assert!(seen >= 3, "only {seen} pipeline configs found");
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_devices_are_errors() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("x.toml");
+        std::fs::write(&path, "method = \"dt\"\nlearning_rate = 1.0\n").unwrap();
+        let e = format!("{:#}", read_file(&path).unwrap_err());
+        assert!(e.contains("learning_rate"), "{e}");
+        assert!(parse_device("cuda:1").is_ok_and(|d| d == Device::Cuda(1)));
+        assert!(parse_device("gpu").is_err());
+    }
+}

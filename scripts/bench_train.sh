@@ -1,0 +1,71 @@
+#!/usr/bin/env bash
+# Benchmark of the trainer (release build, CPU):
+#   1. step time of the tch trainer and of the same step in PyTorch eager (torch 2.13.0, the
+#      bench venv of scripts/setup_bench_torch.sh), small and large, K = 3 and 20, batch 256,
+#      each at 1 and 2 intra-op threads, on random data, one after the other on this machine;
+#   2. the share of step time `dtpipe train` spends waiting for data, on a Lift-All-sized
+#      synthetic dataset (small, K = 20).
+# Prints Markdown tables. Usage: scripts/bench_train.sh [WORK_DIR]   (STEPS=N, THREADS="1 2")
+set -euo pipefail
+repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$repo"
+work=${1:-out/bench-train}
+steps=${STEPS:-10}
+threads=${THREADS:-"1 2"}
+mkdir -p "$work"
+export DTPIPE_LOG=warn
+
+py=$(bash scripts/setup_bench_torch.sh)
+cargo build --release --bin dtpipe >&2
+cargo bench -p dtpipe-train --bench train_step --no-run >&2
+threads_csv=$(echo "$threads" | tr ' ' ',')
+
+: >"$work/steps.jsonl"
+for preset in small large; do
+  for k in 3 20; do
+    warm=3 n=$steps
+    [ "$preset" = large ] && [ "$k" = 20 ] && { warm=2; n=$(( steps < 5 ? steps : 5 )); }
+    cargo bench -q -p dtpipe-train --bench train_step -- --preset "$preset" --context "$k" \
+      --threads "$threads_csv" --warmup "$warm" --steps "$n" --json >>"$work/steps.jsonl"
+    # shellcheck disable=SC2086
+    "$py" python/bench/torch_train_step.py --preset "$preset" --context "$k" --threads $threads \
+      --warmup "$warm" --steps "$n" --json >>"$work/steps.jsonl"
+  done
+done
+
+python3 - "$work/steps.jsonl" <<'PY'
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip().startswith("{")]
+by = {}
+for r in rows:
+    by.setdefault((r["preset"], r["context"], r["threads"]), {})[r["framework"]] = r
+print("| preset | K | threads | tch s/step | PyTorch s/step | tch samples/s | PyTorch samples/s | tch / PyTorch time |")
+print("|---|---:|---:|---:|---:|---:|---:|---:|")
+for (preset, k, t), fw in sorted(by.items(), key=lambda x: (x[0][0] != "small", x[0][1], x[0][2])):
+    a, b = fw.get("tch"), fw.get("pytorch-eager")
+    if not a or not b:
+        continue
+    print(f"| {preset} | {k} | {t} | {a['s_per_step']:.3f} | {b['s_per_step']:.3f} | "
+          f"{a['samples_per_s']:.0f} | {b['samples_per_s']:.0f} | {a['s_per_step'] / b['s_per_step']:.2f} |")
+PY
+
+# Data wait in a real run: PH 200 + MH 300 + MG 1500 synthetic demos, windows for K = 20.
+dtpipe=target/release/dtpipe
+for spec in "mg 1500 3" "ph 200 1" "mh 300 2"; do
+  set -- $spec
+  [ -f "$work/lift_$1.hdf5" ] || $dtpipe synth --tier "$1" --demos "$2" --seed "$3" --output "$work/lift_$1.hdf5"
+done
+[ -f "$work/lift-all/manifest.json" ] || $dtpipe preprocess --input "$work/lift_ph.hdf5" \
+  --input "$work/lift_mh.hdf5" --input "$work/lift_mg.hdf5" --output "$work/lift-all" --context 20 >/dev/null
+for t in $threads; do
+  rm -rf "$work/run-t$t"
+  $dtpipe train --data "$work/lift-all" --out "$work/run-t$t" --preset small --context 20 \
+    --steps $((steps * 3)) --log-every 5 --eval-every 100000 --threads "$t" >/dev/null
+  python3 - "$work/run-t$t/metrics.jsonl" "$t" <<'PY'
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1])][1:]  # the first interval includes start-up
+wait = sum(r["data_wait"] for r in rows) / len(rows)
+sps = sum(r["samples_per_s"] for r in rows) / len(rows)
+print(f"| dtpipe train, small, K=20, batch 256, {sys.argv[2]} thread(s) | {sps:.0f} samples/s | {100 * wait:.2f}% of step time waiting for data |")
+PY
+done
