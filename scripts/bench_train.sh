@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Benchmark of the trainer (release build, CPU):
-#   1. step time of the tch trainer and of the same step in PyTorch eager (torch 2.13.0, the
+#   1. step time of the tch trainer and of the same step in PyTorch eager (torch 2.13.0, fused
+#      scaled-dot-product attention in both; the
 #      bench venv of scripts/setup_bench_torch.sh), small and large, K = 3 and 20, batch 256,
 #      each at 1 and 2 intra-op threads, on random data, one after the other on this machine;
 #   2. the share of step time `dtpipe train` spends waiting for data, on a Lift-All-sized
@@ -28,7 +29,7 @@ for preset in small large; do
     cargo bench -q -p dtpipe-train --bench train_step -- --preset "$preset" --context "$k" \
       --threads "$threads_csv" --warmup "$warm" --steps "$n" --json >>"$work/steps.jsonl"
     # shellcheck disable=SC2086
-    "$py" python/bench/torch_train_step.py --preset "$preset" --context "$k" --threads $threads \
+    "$py" python/bench/torch_train_step.py --sdpa --preset "$preset" --context "$k" --threads $threads \
       --warmup "$warm" --steps "$n" --json >>"$work/steps.jsonl"
   done
 done

@@ -144,7 +144,7 @@ fn direct_gmm_log_prob(means: &[f64], log_stds: &[f64], logits: &[f64], action: 
             .ln();
     let clamped: Vec<f64> = action.iter().map(|x| x.clamp(-0.999, 0.999)).collect();
     let u: Vec<f64> = clamped.iter().map(|x| x.atanh()).collect();
-    let mut density = 0.0;
+    let mut terms = Vec::with_capacity(m);
     for k in 0..m {
         let mut log_n = 0.0;
         for i in 0..a {
@@ -152,10 +152,13 @@ fn direct_gmm_log_prob(means: &[f64], log_stds: &[f64], logits: &[f64], action: 
             let z = (u[i] - mu) / ls.exp();
             log_n += -0.5 * z * z - ls - 0.5 * (2.0 * std::f64::consts::PI).ln();
         }
-        density += (logits[k] - log_z + log_n).exp();
+        terms.push(logits[k] - log_z + log_n);
     }
+    // log Σ exp(terms), shifted by the largest so that far-off modes do not underflow.
+    let top = terms.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let log_mixture = top + terms.iter().map(|t| (t - top).exp()).sum::<f64>().ln();
     let log_det: f64 = clamped.iter().map(|x| (1.0 - x * x).ln()).sum();
-    density.ln() - log_det
+    log_mixture - log_det
 }
 
 fn to_f64(t: &Tensor) -> Vec<f64> {

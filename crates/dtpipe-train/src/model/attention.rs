@@ -45,17 +45,32 @@ impl CausalSelfAttention {
         }
     }
 
-    /// `[B, L, d]` → `[B, L, d]`; `bias` from [`attention_bias`].
+    /// `[B, L, d]` → `[B, L, d]`; `bias` from [`attention_bias`]. libtorch's fused
+    /// scaled-dot-product attention computes softmax(q·kᵀ/√hd + bias)·v; it was faster than the
+    /// same formula written out (see [`CausalSelfAttention::forward_reference`]) on CPU.
     pub fn forward(&self, x: &Tensor, bias: &Tensor, train: bool) -> Tensor {
         let (b, l, d) = x.size3().expect("x is [B, L, d]");
+        let (q, k, v) = self.project(x, train);
+        let dropout = if train { self.dropout_attention } else { 0.0 };
+        let y = Tensor::scaled_dot_product_attention(
+            &q,
+            &k,
+            &v,
+            Some(bias),
+            dropout,
+            false,
+            None,
+            false,
+        );
+        self.proj
+            .forward(&y.transpose(1, 2).contiguous().view([b, l, d]))
+    }
+
+    /// The same attention written out step by step, as the exported graph computes it.
+    pub fn forward_reference(&self, x: &Tensor, bias: &Tensor, train: bool) -> Tensor {
+        let (b, l, d) = x.size3().expect("x is [B, L, d]");
         let hd = d / self.heads;
-        let qkv = self
-            .qkv
-            .forward(x)
-            .dropout(self.dropout_qkv, train)
-            .view([b, l, 3, self.heads, hd])
-            .permute([2, 0, 3, 1, 4]);
-        let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
+        let (q, k, v) = self.project(x, train);
         let scores = q.matmul(&k.transpose(-2, -1)) * (1.0 / (hd as f64).sqrt()) + bias;
         let weights = scores
             .softmax(-1, Kind::Float)
@@ -66,5 +81,41 @@ impl CausalSelfAttention {
             .contiguous()
             .view([b, l, d]);
         self.proj.forward(&y)
+    }
+
+    /// q, k, v as `[B, H, L, hd]` each.
+    fn project(&self, x: &Tensor, train: bool) -> (Tensor, Tensor, Tensor) {
+        let (b, l, d) = x.size3().expect("x is [B, L, d]");
+        let hd = d / self.heads;
+        let qkv = self
+            .qkv
+            .forward(x)
+            .dropout(self.dropout_qkv, train)
+            .view([b, l, 3, self.heads, hd])
+            .permute([2, 0, 3, 1, 4]);
+        (qkv.get(0), qkv.get(1), qkv.get(2))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fused_attention_equals_the_written_out_formula() {
+        tch::manual_seed(11);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let attention = CausalSelfAttention::new(vs.root(), 16, 4, 0.0, 0.0);
+        let x = Tensor::randn([3, 5, 16], (Kind::Float, Device::Cpu));
+        let pad = Tensor::from_slice(&[
+            false, false, false, false, false, false, false, false, true, true, false, true, true,
+            true, true,
+        ])
+        .view([3, 5]);
+        let bias = attention_bias(&pad);
+        let fused = attention.forward(&x, &bias, false);
+        let reference = attention.forward_reference(&x, &bias, false);
+        let diff = (fused - reference).abs().max().double_value(&[]);
+        assert!(diff < 1e-5, "max |fused - reference| = {diff}");
     }
 }
