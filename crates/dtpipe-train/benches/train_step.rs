@@ -1,5 +1,5 @@
 //! Training step time of the tch trainer on random data, as `python/bench/torch_train_step.py`
-//! measures PyTorch eager: one step = zero grads, forward, GMM loss, backward, clip 5.0, AdamW.
+//! measures PyTorch eager: one step = forward, GMM loss, gradients, clip 5.0, AdamW.
 //!
 //! ```text
 //! cargo bench -p dtpipe-train --bench train_step -- [--preset small,large] [--context 3,20]
@@ -23,6 +23,8 @@ struct Args {
     obs_dim: usize,
     action_dim: usize,
     json: bool,
+    /// Also print the median forward / backward / optimizer split to stderr.
+    breakdown: bool,
 }
 
 fn list<T>(v: &str, parse: impl Fn(&str) -> T) -> Vec<T> {
@@ -40,6 +42,7 @@ fn parse_args() -> Args {
         obs_dim: 19,
         action_dim: 7,
         json: false,
+        breakdown: false,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -61,6 +64,7 @@ fn parse_args() -> Args {
             "--obs-dim" => a.obs_dim = value().parse().expect("obs dim"),
             "--action-dim" => a.action_dim = value().parse().expect("action dim"),
             "--json" => a.json = true,
+            "--breakdown" => a.breakdown = true,
             // cargo bench passes --bench to harness=false targets.
             "--bench" => {}
             other => panic!("unknown flag {other}"),
@@ -102,17 +106,26 @@ fn bench(args: &Args, preset: Preset, k: usize, threads: usize) -> f64 {
         .expand([b, k64], false)
         .contiguous();
     let mut times = Vec::with_capacity(args.steps);
+    let mut parts = [Vec::new(), Vec::new(), Vec::new()];
     for i in 0..args.warmup + args.steps {
         let t0 = Instant::now();
-        optimizer.zero_grad();
         let loss = model.forward(&tokens, &pad, true).loss(&actions, &pad);
-        loss.backward();
-        optimizer.clip_grad_norm(5.0);
-        optimizer.step(5e-4);
+        let t1 = Instant::now();
+        let mut grads = optimizer.gradients(&loss);
+        let t2 = Instant::now();
+        AdamW::clip_grad_norm(&mut grads, 5.0);
+        optimizer.step(&mut grads, 5e-4);
         let _ = loss.double_value(&[]);
         if i >= args.warmup {
             times.push(t0.elapsed().as_secs_f64());
+            parts[0].push((t1 - t0).as_secs_f64());
+            parts[1].push((t2 - t1).as_secs_f64());
+            parts[2].push(t2.elapsed().as_secs_f64());
         }
+    }
+    if args.breakdown {
+        let [f, b, o] = parts.map(median);
+        eprintln!("tch fwd {f:.4} bwd {b:.4} opt {o:.4}");
     }
     median(times)
 }

@@ -68,65 +68,64 @@ impl AdamW {
         self.step
     }
 
-    pub fn zero_grad(&self) {
-        for p in &self.params {
-            let mut grad = p.value.grad();
-            if grad.defined() {
-                let _ = grad.detach_().zero_();
-            }
-        }
+    /// The parameters, in the order [`AdamW::gradients`] returns their gradients.
+    pub fn params(&self) -> Vec<&Tensor> {
+        self.params.iter().map(|p| &p.value).collect()
     }
 
-    /// The global L2 norm of all gradients; if above `max_norm`, scales every gradient down so
-    /// it equals `max_norm` (PyTorch's `clip_grad_norm_`). Returns the norm before clipping.
-    pub fn clip_grad_norm(&self, max_norm: f64) -> f64 {
+    /// d loss / d parameter for every parameter, as fresh tensors. Unlike `backward()`, nothing
+    /// accumulates into `.grad`, so there is nothing to zero (PyTorch's `set_to_none`) and no
+    /// extra pass over the gradients.
+    pub fn gradients(&self, loss: &Tensor) -> Vec<Tensor> {
+        Tensor::run_backward(&[loss], &self.params(), false, false)
+    }
+
+    /// The global L2 norm of `grads`; if above `max_norm`, scales them in place so it equals
+    /// `max_norm` (PyTorch's `clip_grad_norm_`). Returns the norm before clipping.
+    pub fn clip_grad_norm(grads: &mut [Tensor], max_norm: f64) -> f64 {
         tch::no_grad(|| {
-            let squares: Vec<Tensor> = self
-                .params
-                .iter()
-                .map(|p| p.value.grad())
-                .filter(|g| g.defined())
-                .map(|g| g.square().sum(Kind::Float))
-                .collect();
-            if squares.is_empty() {
+            if grads.is_empty() {
                 return 0.0;
             }
-            let total = Tensor::stack(&squares, 0).sum(Kind::Float).sqrt();
-            let norm = total.double_value(&[]);
+            let norms: Vec<Tensor> = grads.iter().map(Tensor::norm).collect();
+            let norm = Tensor::stack(&norms, 0).norm().double_value(&[]);
             let coef = max_norm / (norm + 1e-6);
             if coef < 1.0 {
-                for p in &self.params {
-                    let mut g = p.value.grad();
-                    if g.defined() {
-                        let _ = g.g_mul_scalar_(coef);
-                    }
+                for g in grads.iter_mut() {
+                    let _ = g.g_mul_scalar_(coef);
                 }
             }
             norm
         })
     }
 
-    /// One update with learning rate `lr`.
-    pub fn step(&mut self, lr: f64) {
+    /// One update with learning rate `lr`; `grads` in [`AdamW::params`] order (overwritten).
+    pub fn step(&mut self, grads: &mut [Tensor], lr: f64) {
+        assert_eq!(grads.len(), self.params.len(), "one gradient per parameter");
         self.step += 1;
         let t = self.step as i32;
         let bias1 = 1.0 - self.beta1.powi(t);
         let bias2_sqrt = (1.0 - self.beta2.powi(t)).sqrt();
         let step_size = lr / bias1;
+        let grad_scale = (1.0 - self.beta2).sqrt();
         tch::no_grad(|| {
-            for p in &mut self.params {
-                let grad = p.value.grad();
-                if !grad.defined() {
-                    continue;
-                }
+            for (p, grad) in self.params.iter_mut().zip(grads.iter_mut()) {
                 if p.decay && self.weight_decay != 0.0 {
                     let _ = p.value.g_mul_scalar_(1.0 - lr * self.weight_decay);
                 }
-                let _ = p.exp_avg.lerp_(&grad, 1.0 - self.beta1);
+                // m ← β₁m + (1 − β₁)g
+                let _ = p.exp_avg.lerp_(&*grad, 1.0 - self.beta1);
+                // v ← β₂v + (1 − β₂)g², as v·β₂ + (g·√(1 − β₂))² in place
                 let _ = p.exp_avg_sq.g_mul_scalar_(self.beta2);
-                let _ = p.exp_avg_sq.g_add_(&(grad.square() * (1.0 - self.beta2)));
-                let denom = (p.exp_avg_sq.sqrt() / bias2_sqrt) + self.eps;
-                let _ = p.value.g_add_(&(&p.exp_avg / denom * (-step_size)));
+                let _ = grad.g_mul_scalar_(grad_scale);
+                let _ = p.exp_avg_sq.addcmul_(&*grad, &*grad);
+                // θ ← θ − step · m / (√v / √(1 − β₂ᵗ) + ε), reusing the gradient's buffer:
+                // denominator·(−1/step) = (√v + ε√(1 − β₂ᵗ)) · (−1 / (step·√(1 − β₂ᵗ)))
+                let denom = p.exp_avg_sq.sqrt_out(grad);
+                let mut denom = denom;
+                let _ = denom.g_add_scalar_(self.eps * bias2_sqrt);
+                let _ = denom.g_mul_scalar_(-1.0 / (step_size * bias2_sqrt));
+                let _ = p.value.addcdiv_(&p.exp_avg, &denom);
             }
         });
     }

@@ -456,11 +456,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
         // Dropout draws from libtorch's global generator; seeding it per step makes a resumed
         // run draw what the uninterrupted run would have.
         tch::manual_seed(derive_seed(&[train_cfg.seed, SEED_DROPOUT, state.step]) as i64);
-        optimizer.zero_grad();
         let loss = model.forward(&tokens, &pad, true).loss(&actions, &pad);
-        loss.backward();
-        let grad_norm = optimizer.clip_grad_norm(train_cfg.grad_clip);
-        optimizer.step(lr);
+        let mut grads = optimizer.gradients(&loss);
+        let grad_norm = AdamW::clip_grad_norm(&mut grads, train_cfg.grad_clip);
+        optimizer.step(&mut grads, lr);
         let loss_value = loss.double_value(&[]);
         if !loss_value.is_finite() {
             bail!(

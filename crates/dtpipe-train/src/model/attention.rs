@@ -87,13 +87,12 @@ impl CausalSelfAttention {
     fn project(&self, x: &Tensor, train: bool) -> (Tensor, Tensor, Tensor) {
         let (b, l, d) = x.size3().expect("x is [B, L, d]");
         let hd = d / self.heads;
-        let qkv = self
-            .qkv
-            .forward(x)
-            .dropout(self.dropout_qkv, train)
-            .view([b, l, 3, self.heads, hd])
-            .permute([2, 0, 3, 1, 4]);
-        (qkv.get(0), qkv.get(1), qkv.get(2))
+        // split (not a [3, …] view indexed three times): its backward is one concatenation
+        // rather than three zero-filled full-size gradients.
+        let qkv = self.qkv.forward(x).dropout(self.dropout_qkv, train);
+        let heads = |t: &Tensor| t.view([b, l, self.heads, hd]).transpose(1, 2);
+        let parts = qkv.split(d, -1);
+        (heads(&parts[0]), heads(&parts[1]), heads(&parts[2]))
     }
 }
 
