@@ -6,7 +6,7 @@
 #      each at 1 and 2 intra-op threads, on random data, one after the other on this machine;
 #   2. the share of step time `dtpipe train` spends waiting for data, on a Lift-All-sized
 #      synthetic dataset (small, K = 20).
-# Prints Markdown tables. Usage: scripts/bench_train.sh [WORK_DIR]   (STEPS=N, THREADS="1 2")
+# Prints Markdown tables. Usage: scripts/bench_train.sh [WORK_DIR]   (STEPS=N, ROUNDS=N, THREADS="1 2")
 set -euo pipefail
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$repo"
@@ -22,15 +22,24 @@ cargo bench -p dtpipe-train --bench train_step --no-run >&2
 threads_csv=$(echo "$threads" | tr ' ' ',')
 
 : >"$work/steps.jsonl"
-for preset in small large; do
-  for k in 3 20; do
-    warm=3 n=$steps
-    [ "$preset" = large ] && [ "$k" = 20 ] && { warm=2; n=$(( steps < 5 ? steps : 5 )); }
-    cargo bench -q -p dtpipe-train --bench train_step -- --preset "$preset" --context "$k" \
-      --threads "$threads_csv" --warmup "$warm" --steps "$n" --json >>"$work/steps.jsonl"
-    # shellcheck disable=SC2086
-    "$py" python/bench/torch_train_step.py --sdpa --preset "$preset" --context "$k" --threads $threads \
-      --warmup "$warm" --steps "$n" --json >>"$work/steps.jsonl"
+# Rounds alternate which framework goes first; on a small shared machine a single run can be off
+# by 10-20%, so the table reports each framework's best per-round median.
+for round in $(seq "${ROUNDS:-3}"); do
+  for preset in small large; do
+    for k in 3 20; do
+      warm=3 n=$steps
+      [ "$preset" = large ] && [ "$k" = 20 ] && { warm=2; n=$(( steps < 5 ? steps : 5 )); }
+      tch() {
+        cargo bench -q -p dtpipe-train --bench train_step -- --preset "$preset" --context "$k" \
+          --threads "$threads_csv" --warmup "$warm" --steps "$n" --json >>"$work/steps.jsonl"
+      }
+      torch() {
+        # shellcheck disable=SC2086
+        "$py" python/bench/torch_train_step.py --sdpa --preset "$preset" --context "$k" \
+          --threads $threads --warmup "$warm" --steps "$n" --json >>"$work/steps.jsonl"
+      }
+      if [ $((round % 2)) = 1 ]; then tch; torch; else torch; tch; fi
+    done
   done
 done
 
@@ -39,15 +48,15 @@ import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip().startswith("{")]
 by = {}
 for r in rows:
-    by.setdefault((r["preset"], r["context"], r["threads"]), {})[r["framework"]] = r
-print("| preset | K | threads | tch s/step | PyTorch s/step | tch samples/s | PyTorch samples/s | tch / PyTorch time |")
-print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    by.setdefault((r["preset"], r["context"], r["threads"]), {}).setdefault(r["framework"], []).append(r)
+print("| preset | K | threads | tch s/step | PyTorch s/step | tch samples/s | PyTorch samples/s | tch / PyTorch time | rounds |")
+print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
 for (preset, k, t), fw in sorted(by.items(), key=lambda x: (x[0][0] != "small", x[0][1], x[0][2])):
-    a, b = fw.get("tch"), fw.get("pytorch-eager")
-    if not a or not b:
+    if "tch" not in fw or "pytorch-eager" not in fw:
         continue
-    print(f"| {preset} | {k} | {t} | {a['s_per_step']:.3f} | {b['s_per_step']:.3f} | "
-          f"{a['samples_per_s']:.0f} | {b['samples_per_s']:.0f} | {a['s_per_step'] / b['s_per_step']:.2f} |")
+    a = min(r["s_per_step"] for r in fw["tch"])
+    b = min(r["s_per_step"] for r in fw["pytorch-eager"])
+    print(f"| {preset} | {k} | {t} | {a:.3f} | {b:.3f} | {256 / a:.0f} | {256 / b:.0f} | {a / b:.2f} | {len(fw['tch'])} |")
 PY
 
 # Data wait in a real run: PH 200 + MH 300 + MG 1500 synthetic demos, windows for K = 20.
@@ -67,6 +76,6 @@ import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1])][1:]  # the first interval includes start-up
 wait = sum(r["data_wait"] for r in rows) / len(rows)
 sps = sum(r["samples_per_s"] for r in rows) / len(rows)
-print(f"| dtpipe train, small, K=20, batch 256, {sys.argv[2]} thread(s) | {sps:.0f} samples/s | {100 * wait:.2f}% of step time waiting for data |")
+print(f"| dtpipe train, small, K=20, batch 256, {sys.argv[2]} thread(s) | {sps:.0f} samples/s | {100 * wait:.3f}% of step time waiting for data |")
 PY
 done
