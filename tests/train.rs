@@ -85,6 +85,10 @@ fn train_from_a_toml_file_then_resume_with_more_steps() {
         })
         .collect();
     assert_eq!(steps, vec![4, 6, 8, 12, 16], "{metrics}");
+
+    let shown = dtpipe_ok(&["inspect", s(&run)]);
+    assert!(shown.contains("method     dt  (K = 3, head gmm"), "{shown}");
+    assert!(shown.contains("step 16 of 16"), "{shown}");
 }
 
 #[test]

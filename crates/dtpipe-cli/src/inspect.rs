@@ -7,13 +7,16 @@ use dtpipe_robomimic::RobomimicFile;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A robomimic HDF5 file, or a dataset directory written by `dtpipe preprocess`.
+    /// A robomimic HDF5 file, a dataset directory written by `dtpipe preprocess`, or a run
+    /// directory written by `dtpipe train`.
     path: PathBuf,
 }
 
 pub fn run(args: Args) -> Result<()> {
     if args.path.is_dir() && args.path.join(MANIFEST_FILE).exists() {
         inspect_dataset(&args.path)
+    } else if args.path.is_dir() && args.path.join(dtpipe_train::run::CONFIG_FILE).exists() {
+        inspect_run(&args.path)
     } else {
         inspect_hdf5(&args.path)
     }
@@ -27,6 +30,56 @@ fn quantiles(p: &[f32]) -> String {
         "p0 {:.1}  p25 {:.1}  p50 {:.1}  p75 {:.1}  p95 {:.1}  p100 {:.1}",
         p[0], p[25], p[50], p[75], p[95], p[100]
     )
+}
+
+fn inspect_run(path: &std::path::Path) -> Result<()> {
+    use dtpipe_train::run::{RunConfig, read_metrics};
+    let c = RunConfig::load(path)?;
+    let m = &c.model;
+    println!("{}", path.display());
+    println!(
+        "  method     {}  (K = {}, head {}, {} modes)",
+        c.method.name(),
+        m.context,
+        m.head.name(),
+        m.modes
+    );
+    println!(
+        "  model      d = {}, ff = {}, {} layers, {} heads; token {} = obs {} + action {} + rtg",
+        m.d_model, m.d_ff, m.layers, m.heads, m.token_dim, m.obs_dim, m.action_dim
+    );
+    println!(
+        "  data       {} (manifest {}): {} training windows ({} episodes), {} held out ({} episodes)",
+        c.data.dir,
+        &c.data.manifest_sha256[..12.min(c.data.manifest_sha256.len())],
+        c.data.train_windows,
+        c.data.train_episodes,
+        c.data.valid_windows,
+        c.data.valid_episodes
+    );
+    println!(
+        "  schedule   {} steps, batch {}, lr {:e}, warmup {}, seed {}",
+        c.train.steps, c.train.batch, c.train.lr, c.train.warmup_steps, c.train.seed
+    );
+    println!("  returns    {}", quantiles(&c.target_returns));
+    let rows = read_metrics(path)?;
+    if let Some(last) = rows.last() {
+        let best = rows
+            .iter()
+            .filter_map(|r| r.val_loss.map(|v| (r.step, v)))
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        println!(
+            "  progress   step {} of {}: train loss {:.4}{}",
+            last.step,
+            c.train.steps,
+            last.train_loss,
+            best.map(|(s, v)| format!(", best validation loss {v:.4} at step {s}"))
+                .unwrap_or_default()
+        );
+    } else {
+        println!("  progress   no metrics yet");
+    }
+    Ok(())
 }
 
 fn inspect_hdf5(path: &std::path::Path) -> Result<()> {
