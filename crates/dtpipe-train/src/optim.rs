@@ -8,7 +8,7 @@
 use std::collections::HashMap;
 
 use anyhow::{Context, Result, bail};
-use tch::{Kind, Tensor, nn};
+use tch::{Tensor, nn};
 
 #[derive(Debug)]
 struct Param {
