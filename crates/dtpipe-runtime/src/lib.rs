@@ -1,0 +1,20 @@
+//! dtpipe's policy runtime: runs an ONNX policy written by `dtpipe export-onnx` with tract.
+//!
+//! [`Policy::load`] reads the file's metadata (`schemas/policy-onnx.md`), checks the graph
+//! against the contract and builds an optimized tract plan with symbolic batch and sequence
+//! length. An [`Episode`] keeps the last K observations, previous actions and returns-to-go;
+//! [`Policy::act`] adds an observation and returns an action (sampled from the head with the
+//! episode's seed, or its mode; tanh applied), [`Episode::observe_reward`] decrements the RTG,
+//! and [`Policy::act_batch`] steps many episodes in one forward pass.
+//!
+//! This crate is what a deployment builds: it depends on tract and serde only — no libtorch,
+//! HDF5 or Python. It does not train, export, or talk to a simulator.
+
+pub mod episode;
+pub mod meta;
+pub mod policy;
+pub mod rng;
+
+pub use episode::{ActionSelection, Episode, EpisodeOptions, TargetReturn, check_obs};
+pub use meta::{HeadKind, ObsKey, PolicyMeta};
+pub use policy::{ForwardInput, Output, Outputs, Policy};

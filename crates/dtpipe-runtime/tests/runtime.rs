@@ -1,0 +1,297 @@
+//! The runtime on policies with random weights: the context at episode start and after K steps,
+//! RTG bookkeeping and target strategies, seeded sampling, the batch API against single
+//! episodes, and clear errors for bad files and bad observations.
+
+mod common;
+
+use dtpipe_runtime::{ActionSelection, Episode, EpisodeOptions, HeadKind, Policy, TargetReturn};
+use prost::Message;
+
+fn obs(t: usize) -> Vec<f32> {
+    let x = t as f32 * 0.3;
+    vec![x.sin(), x.cos(), 0.5 * x.sin() * x.cos(), t as f32 / 10.0]
+}
+
+fn policy(head: &str, k: usize) -> Policy {
+    Policy::from_bytes(&common::bytes(head, k)).expect("policy loads")
+}
+
+fn sample(seed: u64) -> EpisodeOptions {
+    EpisodeOptions {
+        seed,
+        ..EpisodeOptions::default()
+    }
+}
+
+#[test]
+fn loads_with_its_metadata_from_a_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("policy.onnx");
+    std::fs::write(&path, common::bytes("gmm", 5)).unwrap();
+    let p = Policy::load(&path).unwrap();
+    let m = p.meta();
+    assert_eq!(m.head, HeadKind::Gmm);
+    assert_eq!((m.obs_dim, m.action_dim, m.context, m.modes), (4, 2, 5, 3));
+    assert_eq!(m.target_returns, common::target_returns());
+    assert_eq!(m.obs_keys[1].name, "object");
+    assert_eq!(m.env_args["ph"]["env_name"], "Toy");
+    assert_eq!(m.manifest_sha256.len(), 64);
+}
+
+#[test]
+fn the_context_starts_with_a_zero_action_and_keeps_the_last_k_tokens() {
+    let k = 3;
+    let p = policy("gmm", k);
+    let mut ep = p.episode(sample(0)).unwrap();
+    assert!(ep.is_empty());
+    let first = p.act(&mut ep, &obs(0)).unwrap();
+    assert_eq!(ep.len(), 1);
+    let (o, a, r) = ep.tokens().next().unwrap();
+    assert_eq!(o, obs(0).as_slice());
+    assert_eq!(a, &[0.0, 0.0]);
+    assert_eq!(r, 950.0); // p95 of 0, 10, …, 1000
+    assert_eq!(ep.last_action(), first.as_slice());
+
+    let mut actions = vec![first];
+    for t in 1..7 {
+        actions.push(p.act(&mut ep, &obs(t)).unwrap());
+        assert_eq!(ep.len(), (t + 1).min(k));
+    }
+    assert_eq!(ep.steps(), 7);
+    // After K steps the window holds steps 4, 5, 6, each with the action taken before it.
+    let tokens: Vec<_> = ep.tokens().collect();
+    for (i, (o, a, _)) in tokens.iter().enumerate() {
+        let t = 7 - k + i;
+        assert_eq!(*o, obs(t).as_slice(), "token {i}");
+        assert_eq!(*a, actions[t - 1].as_slice(), "token {i}");
+    }
+    for a in actions.iter().flatten() {
+        assert!((-1.0..=1.0).contains(a), "action {a} outside [-1, 1]");
+    }
+}
+
+#[test]
+fn rewards_decrement_the_return_to_go() {
+    let p = policy("gmm", 4);
+    let mut ep = p.episode(sample(0)).unwrap();
+    assert_eq!(ep.target_return(), 950.0);
+    p.act(&mut ep, &obs(0)).unwrap();
+    ep.observe_reward(0.0).unwrap();
+    p.act(&mut ep, &obs(1)).unwrap();
+    ep.observe_reward(400.0).unwrap();
+    assert_eq!(ep.rtg(), 550.0);
+    p.act(&mut ep, &obs(2)).unwrap();
+    ep.observe_reward(1.5).unwrap();
+    let rtgs: Vec<f32> = ep.tokens().map(|(_, _, r)| r).collect();
+    assert_eq!(rtgs, vec![950.0, 950.0, 550.0]);
+    assert_eq!(ep.rtg(), 548.5);
+    assert!(ep.observe_reward(f32::NAN).is_err());
+
+    let target = |t| {
+        p.episode(EpisodeOptions {
+            target: t,
+            ..EpisodeOptions::default()
+        })
+    };
+    assert_eq!(target(TargetReturn::Percentile(50)).unwrap().rtg(), 500.0);
+    assert_eq!(target(TargetReturn::Percentile(100)).unwrap().rtg(), 1000.0);
+    assert_eq!(target(TargetReturn::Fixed(123.0)).unwrap().rtg(), 123.0);
+    let e = target(TargetReturn::Percentile(101)).unwrap_err();
+    assert!(e.to_string().contains("percentile 101"), "{e}");
+    assert!(target(TargetReturn::Fixed(f32::INFINITY)).is_err());
+}
+
+fn rollout(p: &Policy, opts: EpisodeOptions, steps: usize) -> Vec<Vec<f32>> {
+    let mut ep = p.episode(opts).unwrap();
+    (0..steps)
+        .map(|t| {
+            let a = p.act(&mut ep, &obs(t)).unwrap();
+            ep.observe_reward(1.0).unwrap();
+            a
+        })
+        .collect()
+}
+
+#[test]
+fn seeded_sampling_is_reproducible_and_the_mode_ignores_the_seed() {
+    for head in ["gmm", "gaussian"] {
+        let p = policy(head, 3);
+        assert_eq!(
+            rollout(&p, sample(7), 5),
+            rollout(&p, sample(7), 5),
+            "{head}"
+        );
+        assert_ne!(
+            rollout(&p, sample(7), 5),
+            rollout(&p, sample(8), 5),
+            "{head}"
+        );
+        let mode = |seed| {
+            rollout(
+                &p,
+                EpisodeOptions {
+                    selection: ActionSelection::Mode,
+                    seed,
+                    ..EpisodeOptions::default()
+                },
+                5,
+            )
+        };
+        assert_eq!(mode(1), mode(2), "{head}");
+        assert_ne!(mode(1), rollout(&p, sample(1), 5), "{head}");
+    }
+    // The deterministic head has nothing to sample.
+    let p = policy("deterministic", 3);
+    assert_eq!(rollout(&p, sample(1), 4), rollout(&p, sample(2), 4));
+}
+
+#[test]
+fn a_batch_step_equals_stepping_each_episode_alone() {
+    let p = policy("gmm", 4);
+    // Episodes at different points (0, 2 and 6 steps in), so the batch pads their windows.
+    let prepare = |seed: u64, steps: usize| -> Episode {
+        let mut ep = p.episode(sample(seed)).unwrap();
+        for t in 0..steps {
+            p.act(&mut ep, &obs(t + seed as usize)).unwrap();
+            ep.observe_reward(2.0).unwrap();
+        }
+        ep
+    };
+    let mut batch = vec![prepare(0, 0), prepare(1, 2), prepare(2, 6)];
+    let mut alone = batch.clone();
+    for step in 0..3 {
+        let observations: Vec<Vec<f32>> = (0..3).map(|i| obs(10 * i + step)).collect();
+        let refs: Vec<&[f32]> = observations.iter().map(Vec::as_slice).collect();
+        let together = p.act_batch(&mut batch, &refs).unwrap();
+        for (i, ep) in alone.iter_mut().enumerate() {
+            let single = p.act(ep, &observations[i]).unwrap();
+            for (x, y) in single.iter().zip(&together[i]) {
+                assert!(
+                    (x - y).abs() < 1e-5,
+                    "step {step} episode {i}: {single:?} vs {:?}",
+                    together[i]
+                );
+            }
+        }
+    }
+    let lens: Vec<usize> = batch.iter().map(Episode::len).collect();
+    assert_eq!(lens, vec![3, 4, 4]);
+}
+
+#[test]
+fn bad_observations_are_refused_and_leave_the_episode_as_it_was() {
+    let p = policy("gmm", 2);
+    let mut ep = p.episode(sample(0)).unwrap();
+    p.act(&mut ep, &obs(0)).unwrap();
+    p.act(&mut ep, &obs(1)).unwrap();
+    let before: Vec<(Vec<f32>, Vec<f32>, f32)> = ep
+        .tokens()
+        .map(|(o, a, r)| (o.to_vec(), a.to_vec(), r))
+        .collect();
+
+    let e = p.act(&mut ep, &[0.0; 3]).unwrap_err().to_string();
+    assert!(
+        e.contains("observation has 3 values, the policy expects 4"),
+        "{e}"
+    );
+    assert!(e.contains("robot0_eef_pos 3, object 1"), "{e}");
+
+    let mut bad = obs(2);
+    bad[3] = f32::NAN;
+    let e = p.act(&mut ep, &bad).unwrap_err().to_string();
+    assert!(e.contains("object[0]") && e.contains("NaN"), "{e}");
+    bad[3] = 0.0;
+    bad[1] = f32::INFINITY;
+    let e = p.act(&mut ep, &bad).unwrap_err().to_string();
+    assert!(e.contains("robot0_eef_pos[1]"), "{e}");
+
+    let after: Vec<(Vec<f32>, Vec<f32>, f32)> = ep
+        .tokens()
+        .map(|(o, a, r)| (o.to_vec(), a.to_vec(), r))
+        .collect();
+    assert_eq!(before, after);
+    assert_eq!(ep.steps(), 2);
+
+    // In a batch, the message says which episode.
+    let mut eps = vec![p.episode(sample(0)).unwrap(), p.episode(sample(1)).unwrap()];
+    let good = obs(0);
+    let e = format!(
+        "{:#}",
+        p.act_batch(&mut eps, &[good.as_slice(), &[1.0f32][..]])
+            .unwrap_err()
+    );
+    assert!(e.contains("episode 1"), "{e}");
+    let e = format!(
+        "{:#}",
+        p.act_batch(&mut eps, &[good.as_slice()]).unwrap_err()
+    );
+    assert!(e.contains("2 episodes but 1 observations"), "{e}");
+}
+
+#[test]
+fn files_that_are_not_dtpipe_policies_are_refused() {
+    let e = format!(
+        "{:#}",
+        Policy::from_bytes(b"certainly not protobuf").unwrap_err()
+    );
+    assert!(
+        e.contains("not an ONNX model") || e.contains("not a dtpipe policy"),
+        "{e}"
+    );
+
+    let mut model = common::model("gmm", 3);
+    model.metadata_props.clear();
+    let e = format!(
+        "{:#}",
+        Policy::from_bytes(&model.encode_to_vec()).unwrap_err()
+    );
+    assert!(e.contains("not a dtpipe policy"), "{e}");
+
+    let mut model = common::model("gmm", 3);
+    for p in &mut model.metadata_props {
+        if p.key == "dtpipe.format_version" {
+            p.value = "99".into();
+        }
+    }
+    let e = format!(
+        "{:#}",
+        Policy::from_bytes(&model.encode_to_vec()).unwrap_err()
+    );
+    assert!(e.contains("format version 99"), "{e}");
+
+    // Metadata that disagrees with the graph (a wrong obs dim).
+    let mut model = common::model("gmm", 3);
+    for p in &mut model.metadata_props {
+        if p.key == "dtpipe.obs_dim" {
+            p.value = "5".into();
+        }
+    }
+    let e = format!(
+        "{:#}",
+        Policy::from_bytes(&model.encode_to_vec()).unwrap_err()
+    );
+    assert!(e.contains("obs keys add up to 4"), "{e}");
+
+    let e = format!(
+        "{:#}",
+        Policy::load("/nonexistent/policy.onnx").unwrap_err()
+    );
+    assert!(e.contains("cannot read"), "{e}");
+}
+
+#[test]
+fn windows_longer_than_k_are_refused_by_forward() {
+    let p = policy("deterministic", 2);
+    let e = p
+        .forward(&dtpipe_runtime::ForwardInput {
+            batch: 1,
+            seq: 3,
+            obs: vec![0.0; 12],
+            prev_action: vec![0.0; 6],
+            rtg: vec![0.0; 3],
+            pad_mask: vec![false; 3],
+        })
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("context is K = 2"), "{e}");
+}
