@@ -2,6 +2,7 @@
 //! calls into a library crate; no pipeline logic lives here.
 
 mod collect;
+mod export;
 mod inspect;
 mod preprocess;
 mod synth;
@@ -37,6 +38,8 @@ enum Command {
     Collect(collect::Args),
     /// Train a Decision Transformer (or a BC baseline) on a preprocessed dataset.
     Train(Box<train::Args>),
+    /// Export a trained run as an ONNX policy, checked against the tch model with tract.
+    ExportOnnx(export::Args),
 }
 
 /// A quality tier on the command line (`--tier ph|mh|mg`).
@@ -73,6 +76,7 @@ fn main() -> ExitCode {
         Command::Synth(args) => synth::run(args),
         Command::Collect(args) => collect::run(args),
         Command::Train(args) => train::run(*args),
+        Command::ExportOnnx(args) => export::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
