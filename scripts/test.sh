@@ -9,5 +9,7 @@ bash scripts/setup.sh
 echo "== cargo test"
 cargo test --workspace --all-targets
 echo "== pytest"
-cargo build --bin dtpipe
+# `cargo test` above built the binary (the integration tests run it); a separate `cargo build`
+# would resolve features without the dev-dependencies and rebuild half the tree.
+[ -x target/debug/dtpipe ] || cargo build --bin dtpipe
 DTPIPE_BIN="$repo/target/debug/dtpipe" MUJOCO_GL=disable .venv/bin/python -m pytest python/tests -q
