@@ -28,6 +28,19 @@ fn dataset(dir: &Path) -> std::path::PathBuf {
     data
 }
 
+/// The `step` of every row of a run's metrics.jsonl.
+fn logged_steps(run: &Path) -> Vec<u64> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect()
+}
+
 #[test]
 fn train_from_a_toml_file_then_resume_with_more_steps() {
     let tmp = tempfile::tempdir().unwrap();
@@ -61,30 +74,14 @@ fn train_from_a_toml_file_then_resume_with_more_steps() {
         config_json["target_returns"][95],
         manifest["returns"]["overall"]["percentiles"][95]
     );
-    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
-    let steps: Vec<u64> = metrics
-        .lines()
-        .map(|l| {
-            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
-                .as_u64()
-                .unwrap()
-        })
-        .collect();
+    let steps = logged_steps(&run);
     assert_eq!(steps, vec![4, 6, 8, 12]);
 
     // Flags win over the file; --resume keeps the schedule and extends it.
     let out = dtpipe_ok(&["train", "--config", s(&config), "--resume", "--steps", "16"]);
     assert!(out.contains("step 16"), "{out}");
-    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
-    let steps: Vec<u64> = metrics
-        .lines()
-        .map(|l| {
-            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
-                .as_u64()
-                .unwrap()
-        })
-        .collect();
-    assert_eq!(steps, vec![4, 6, 8, 12, 16], "{metrics}");
+    let steps = logged_steps(&run);
+    assert_eq!(steps, vec![4, 6, 8, 12, 16]);
 
     let shown = dtpipe_ok(&["inspect", s(&run)]);
     assert!(shown.contains("method     dt  (K = 3, head gmm"), "{shown}");

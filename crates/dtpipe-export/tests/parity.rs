@@ -3,6 +3,8 @@
 //! episode stepped by the runtime against the same windows built by hand, the metadata, and
 //! the export's refusals.
 
+// The trainer tests' toy world, shared rather than copied.
+#[path = "../../dtpipe-train/tests/common/mod.rs"]
 mod common;
 
 use std::path::{Path, PathBuf};

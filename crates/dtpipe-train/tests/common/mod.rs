@@ -1,4 +1,4 @@
-//! Small datasets built in memory for the trainer's tests.
+//! Small datasets built in memory for the trainer's tests (and the export's parity tests).
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
