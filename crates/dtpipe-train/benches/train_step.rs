@@ -44,6 +44,7 @@ fn parse_args() -> Args {
         json: false,
         breakdown: false,
     };
+    let mut bench_mode = false;
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
         let mut value = || it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
@@ -65,10 +66,19 @@ fn parse_args() -> Args {
             "--action-dim" => a.action_dim = value().parse().expect("action dim"),
             "--json" => a.json = true,
             "--breakdown" => a.breakdown = true,
-            // cargo bench passes --bench to harness=false targets.
-            "--bench" => {}
+            // cargo bench passes --bench to harness=false targets; `cargo test --all-targets`
+            // runs them without it, and then one tiny step is enough to show the bench works.
+            "--bench" => bench_mode = true,
             other => panic!("unknown flag {other}"),
         }
+    }
+    if !bench_mode {
+        a.presets = vec![Preset::Tiny];
+        a.contexts = vec![3];
+        a.threads = vec![1];
+        a.batch = 8;
+        a.steps = 1;
+        a.warmup = 0;
     }
     a
 }
