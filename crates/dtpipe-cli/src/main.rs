@@ -2,6 +2,7 @@
 //! calls into a library crate; no pipeline logic lives here.
 
 mod collect;
+mod eval;
 mod export;
 mod inspect;
 mod preprocess;
@@ -40,6 +41,9 @@ enum Command {
     Train(Box<train::Args>),
     /// Export a trained run as an ONNX policy, checked against the tch model with tract.
     ExportOnnx(export::Args),
+    /// Run an exported policy (or the scripted controllers) in robosuite on N envs at once and
+    /// write a report with the success rate and its 95% interval.
+    Eval(eval::Args),
 }
 
 /// A quality tier on the command line (`--tier ph|mh|mg`).
@@ -77,6 +81,7 @@ fn main() -> ExitCode {
         Command::Collect(args) => collect::run(args),
         Command::Train(args) => train::run(*args),
         Command::ExportOnnx(args) => export::run(args),
+        Command::Eval(args) => eval::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

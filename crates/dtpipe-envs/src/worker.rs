@@ -211,6 +211,10 @@ impl Worker {
         if std::env::var_os("MUJOCO_GL").is_none() {
             command.env("MUJOCO_GL", "disable");
         }
+        // Its own process group: a Ctrl-C at the terminal reaches dtpipe, which winds down and
+        // closes its workers, rather than killing every worker mid-request.
+        #[cfg(unix)]
+        std::os::unix::process::CommandExt::process_group(&mut command, 0);
         let mut child = command.spawn().map_err(|e| {
             anyhow::anyhow!(
                 "cannot start the env worker with {}: {e}; {SETUP_HINT}",
