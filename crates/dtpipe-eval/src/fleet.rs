@@ -4,9 +4,9 @@
 //! A slot is one thread and the worker process it owns. Requests go to a slot's thread; every
 //! reply comes back on one shared channel, tagged with its slot, so the evaluation loop can
 //! wait for a lockstep round of steps while resets (ten times slower than a step) arrive when
-//! they are done. A request that fails in any way kills the slot's worker; the slot starts a
-//! fresh one with its next request, and the failure goes back to the loop, which decides
-//! whether to re-run the episode.
+//! they are done. A request that fails in any way kills the slot's worker; the failure goes
+//! back to the loop, which decides whether to re-run the episode, and the slot starts a fresh
+//! worker at once (or, if that fails, with its next request).
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
@@ -277,21 +277,17 @@ impl SlotThread {
             let outcome = match request {
                 Request::Reset { seed, .. } => reset(w, seed),
                 Request::Step { step, action, .. } => {
-                    match self.take_fault(job, step) {
-                        Some(FaultKind::Crash) => {
-                            let _ = w.crash();
-                        }
-                        Some(FaultKind::Hang) => {
-                            let _ = w.hang();
-                        }
-                        None => {}
-                    }
-                    if w.is_broken() {
-                        Err(anyhow!("the injected fault broke worker {}", w.pid()))
-                    } else {
-                        w.step(&action)
+                    let injected = match self.take_fault(job, step) {
+                        Some(FaultKind::Crash) => w.crash().err(),
+                        Some(FaultKind::Hang) => w.hang().err(),
+                        None => None,
+                    };
+                    match injected {
+                        Some(e) => Err(anyhow::Error::from(e).context("injected fault")),
+                        None => w
+                            .step(&action)
                             .map(Event::Step)
-                            .map_err(anyhow::Error::from)
+                            .map_err(anyhow::Error::from),
                     }
                 }
             };
@@ -306,6 +302,7 @@ impl SlotThread {
                     Err(e.context(format!("env worker {} (job {job})", self.index)))
                 }
             };
+            let failed = outcome.is_err();
             if self
                 .replies
                 .send(Reply {
@@ -316,6 +313,18 @@ impl SlotThread {
                 .is_err()
             {
                 break;
+            }
+            // Start the replacement at once, while the loop re-plans (a later request retries
+            // if this start fails).
+            if failed {
+                match self.start_worker() {
+                    Ok((w, _)) => {
+                        self.restarts.fetch_add(1, Ordering::Relaxed);
+                        tracing::info!("env worker {} restarted (pid {})", self.index, w.pid());
+                        worker = Some(w);
+                    }
+                    Err(e) => tracing::warn!("restarting env worker {} failed: {e:#}", self.index),
+                }
             }
         }
         if let Some(w) = worker {
