@@ -276,13 +276,19 @@ pub fn policy_json(meta: &PolicyMeta, path: &Path) -> Value {
         "context": meta.context,
         "head": meta.raw.get("head"),
         "modes": meta.modes,
-        "target_returns": meta.target_returns,
+        "target_returns": meta.target_returns.iter().map(|&v| shortest(v)).collect::<Vec<_>>(),
         "reward": meta.reward,
         "env_args": meta.env_args,
         "schedule": meta.schedule,
         "manifest_sha256": meta.manifest_sha256,
         "opset": meta.opset,
     })
+}
+
+/// An f32 as the f64 with the same shortest decimal form (469.7, not 469.70001220703125), so
+/// the report's numbers read like the metadata's and the rows' f32 fields.
+fn shortest(v: f32) -> f64 {
+    v.to_string().parse().unwrap_or(f64::from(v))
 }
 
 /// Writes `bytes` to a temporary sibling of `path` and renames it into place.

@@ -2,7 +2,7 @@
 //! `schemas/run.md`, deserialized here with our own structs so that this crate does not depend on
 //! the trainer and its libtorch) and a safetensors checkpoint's `model.*` tensors.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail, ensure};
@@ -77,8 +77,9 @@ pub struct DataSpec {
     pub obs_keys: Vec<ObsKey>,
     /// The manifest's reward spec, carried through as is.
     pub reward: serde_json::Value,
-    /// Each source's robomimic `env_args`, by source tag.
-    pub env_args: BTreeMap<String, serde_json::Value>,
+    /// Each source's robomimic `env_args`, by source tag, in the dataset's input order (the
+    /// first is the env an evaluation uses by default).
+    pub env_args: serde_json::Map<String, serde_json::Value>,
 }
 
 /// The head kinds the export knows.

@@ -11,7 +11,7 @@
 //! Every file is written under a temporary name and renamed, so a crash leaves the previous
 //! version, never half of a new one.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -53,8 +53,9 @@ pub struct DataInfo {
     /// filtered-bc: the lowest episode return kept.
     pub filter_threshold: Option<f32>,
     pub reward: RewardSpec,
-    /// Each source's robomimic `env_args`, by source tag.
-    pub env_args: BTreeMap<String, serde_json::Value>,
+    /// Each source's robomimic `env_args`, by source tag, in the dataset's input order (the
+    /// first is the env an evaluation uses by default).
+    pub env_args: serde_json::Map<String, serde_json::Value>,
 }
 
 /// `config.json`.

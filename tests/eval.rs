@@ -1,0 +1,324 @@
+//! `dtpipe eval` end to end against real robosuite (needs the set-up's venv): a tiny collected
+//! Lift dataset → preprocess → a few training steps → export-onnx → eval, then the report's
+//! structure, counts and RTG bookkeeping, the checks that refuse bad requests, and Ctrl-C.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::{Mutex, OnceLock};
+use std::time::Duration;
+
+use common::{dtpipe_err, dtpipe_ok, s};
+use serde_json::Value;
+
+/// Each evaluation starts simulator processes (~750 MB, seconds each): one test at a time.
+static SIM: Mutex<()> = Mutex::new(());
+
+fn require_venv() {
+    let venv = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
+    assert!(
+        venv.is_file(),
+        "these tests need the simulator venv at {}: run `bash scripts/setup.sh` first",
+        venv.display()
+    );
+}
+
+/// collect (Lift ph 3 + mg 2) → preprocess (K = 3) → train (4 steps) → export, once per test
+/// binary. Returns the directory and the policy file.
+fn policy() -> &'static (tempfile::TempDir, PathBuf) {
+    static POLICY: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+    POLICY.get_or_init(|| {
+        require_venv();
+        let tmp = tempfile::tempdir().unwrap();
+        let d = |name: &str| tmp.path().join(name);
+        for (tier, n) in [("ph", "3"), ("mg", "2")] {
+            let file = d(&format!("{tier}.hdf5"));
+            dtpipe_ok(&[
+                "collect",
+                "--task",
+                "lift",
+                "--tier",
+                tier,
+                "--episodes",
+                n,
+                "--output",
+                s(&file),
+                "--seed",
+                "11",
+                "--horizon",
+                "150",
+            ]);
+        }
+        let ph = format!("ph={}", s(&d("ph.hdf5")));
+        let mg = format!("mg={}", s(&d("mg.hdf5")));
+        dtpipe_ok(&[
+            "preprocess",
+            "--input",
+            &ph,
+            "--input",
+            &mg,
+            "--output",
+            s(&d("data")),
+            "--context",
+            "3",
+        ]);
+        dtpipe_ok(&[
+            "train",
+            "--data",
+            s(&d("data")),
+            "--out",
+            s(&d("run")),
+            "--preset",
+            "tiny",
+            "--context",
+            "3",
+            "--steps",
+            "4",
+            "--batch",
+            "16",
+            "--warmup-steps",
+            "2",
+            "--eval-every",
+            "4",
+            "--threads",
+            "1",
+        ]);
+        let onnx = d("policy.onnx");
+        dtpipe_ok(&["export-onnx", "--run", s(&d("run")), "--output", s(&onnx)]);
+        (tmp, onnx)
+    })
+}
+
+fn read(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn a_trained_policy_is_evaluated_in_robosuite_and_reported() {
+    let (dir, onnx) = policy();
+    let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let report_path = dir.path().join("reports/lift.json");
+    let out = dtpipe_ok(&[
+        "eval",
+        "--policy",
+        s(onnx),
+        "--task",
+        "lift",
+        "--episodes",
+        "3",
+        "--workers",
+        "2",
+        "--horizon",
+        "25",
+        "--seed",
+        "3",
+        "--report",
+        s(&report_path),
+    ]);
+    // The console table: one line for the target, the throughput line, the report's path.
+    assert!(
+        out.contains("p95") && out.contains("/3 ") && out.contains("env steps"),
+        "{out}"
+    );
+    let r = read(&report_path);
+    assert_eq!(r["format"], "dtpipe-eval-report");
+    assert_eq!(r["complete"], true);
+    assert_eq!(r["task"], "lift");
+    assert_eq!(r["agent"]["kind"], "policy");
+    assert_eq!(r["agent"]["selection"], "sample");
+    // The env was rebuilt from the first source's recorded env_args.
+    assert_eq!(r["env_source"], "ph");
+    assert_eq!(r["env_args"]["env_name"], "Lift");
+    assert_eq!(r["policy"]["context"], 3);
+    assert_eq!(r["policy"]["env_args"]["ph"]["env_name"], "Lift");
+    let results = r["results"].as_array().unwrap();
+    assert_eq!(results.len(), 1);
+    let res = &results[0];
+    assert_eq!(res["target"], "p95");
+    let target = res["target_rtg"].as_f64().unwrap();
+    assert_eq!(target, r["policy"]["target_returns"][95].as_f64().unwrap());
+    assert_eq!(
+        (res["requested"].as_u64(), res["finished"].as_u64()),
+        (Some(3), Some(3))
+    );
+    let rows = res["episodes"].as_array().unwrap();
+    assert_eq!(rows.len(), 3);
+    let mut steps = 0;
+    for (i, row) in rows.iter().enumerate() {
+        assert_eq!(row["episode"], i);
+        assert!(row["seed"].as_u64().unwrap() >= 1 << 31, "{row}");
+        let n = row["steps"].as_u64().unwrap();
+        let success = row["success"].as_bool().unwrap();
+        assert!(n >= 1 && n <= 25 && (success || n == 25), "{row}");
+        steps += n;
+        // The RTG was decremented by exactly the shaped rewards.
+        let ret = row["return"].as_f64().unwrap();
+        assert_eq!(row["target_rtg"].as_f64().unwrap(), target);
+        assert!(
+            (row["final_rtg"].as_f64().unwrap() - (target - ret)).abs() < 1e-3,
+            "{row}"
+        );
+        if success {
+            assert_eq!(ret, 500.0 - n as f64);
+        } else {
+            assert_eq!(ret, 0.0);
+        }
+    }
+    let t = &r["throughput"];
+    assert_eq!(t["env_steps"].as_u64(), Some(steps));
+    assert!(t["policy_ms_per_step"].as_f64().unwrap() > 0.0);
+    assert_eq!(r["faults"]["retries"], 0);
+    let [lo, hi] = [0, 1].map(|i| res["success_ci95"][i].as_f64().unwrap());
+    let rate = res["success_rate"].as_f64().unwrap();
+    assert!(lo <= rate && rate <= hi && hi > lo, "{res}");
+
+    // An existing report is not replaced without --overwrite.
+    let before = std::fs::read(&report_path).unwrap();
+    let err = dtpipe_err(&[
+        "eval",
+        "--policy",
+        s(onnx),
+        "--episodes",
+        "1",
+        "--report",
+        s(&report_path),
+    ]);
+    assert!(
+        err.contains("--overwrite") && err.contains(s(&report_path)),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(&report_path).unwrap(), before);
+}
+
+#[test]
+fn a_sweep_writes_one_result_per_target_and_a_figure() {
+    let (dir, onnx) = policy();
+    let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let report_path = dir.path().join("sweep.json");
+    dtpipe_ok(&[
+        "eval",
+        "--policy",
+        s(onnx),
+        "--episodes",
+        "2",
+        "--workers",
+        "2",
+        "--horizon",
+        "8",
+        "--sweep-rtg",
+        "p0:p100:3",
+        "--mode",
+        "--report",
+        s(&report_path),
+    ]);
+    let r = read(&report_path);
+    assert_eq!(r["agent"]["selection"], "mode");
+    let results = r["results"].as_array().unwrap();
+    let targets: Vec<&str> = results
+        .iter()
+        .map(|x| x["target"].as_str().unwrap())
+        .collect();
+    assert_eq!(targets, ["p0", "p50", "p100"]);
+    // Every target runs on the same env seeds.
+    let seeds = |x: &Value| -> Vec<u64> {
+        x["episodes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["seed"].as_u64().unwrap())
+            .collect()
+    };
+    assert_eq!(seeds(&results[0]), seeds(&results[2]));
+    let png = std::fs::read(dir.path().join("sweep.png")).unwrap();
+    assert_eq!(&png[..4], b"\x89PNG");
+}
+
+#[test]
+fn mismatched_tasks_unknown_sources_and_bad_targets_are_refused() {
+    let (dir, onnx) = policy();
+    let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let report = dir.path().join("refused.json");
+    let err = dtpipe_err(&[
+        "eval",
+        "--policy",
+        s(onnx),
+        "--task",
+        "can",
+        "--report",
+        s(&report),
+    ]);
+    assert!(err.contains("--task can") && err.contains("lift"), "{err}");
+    let err = dtpipe_err(&[
+        "eval",
+        "--policy",
+        s(onnx),
+        "--env-source",
+        "mh",
+        "--report",
+        s(&report),
+    ]);
+    assert!(
+        err.contains("no source `mh`") && err.contains("ph, mg"),
+        "{err}"
+    );
+    let err = dtpipe_err(&[
+        "eval",
+        "--policy",
+        s(onnx),
+        "--target-rtg",
+        "p120",
+        "--report",
+        s(&report),
+    ]);
+    assert!(err.contains("p120"), "{err}");
+    let err = dtpipe_err(&["eval", "--scripted", "--report", s(&report)]);
+    assert!(err.contains("--task"), "{err}");
+    let missing = dir.path().join("nope.onnx");
+    let err = dtpipe_err(&["eval", "--policy", s(&missing), "--report", s(&report)]);
+    assert!(err.contains(s(&missing)), "{err}");
+    assert!(!report.exists(), "a refused evaluation wrote a report");
+}
+
+#[test]
+fn ctrl_c_writes_a_partial_report() {
+    let (dir, onnx) = policy();
+    let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let report_path = dir.path().join("partial.json");
+    let child = Command::new(env!("CARGO_BIN_EXE_dtpipe"))
+        .args([
+            "eval",
+            "--policy",
+            s(onnx),
+            "--episodes",
+            "400",
+            "--workers",
+            "2",
+            "--report",
+            s(&report_path),
+        ])
+        .env("DTPIPE_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Long enough for the workers to start and some episodes to run on most machines; the
+    // report must be a valid partial one whenever the interrupt lands.
+    std::thread::sleep(Duration::from_secs(20));
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{stderr}");
+    assert!(stderr.contains("partial report"), "{stderr}");
+    let r = read(&report_path);
+    assert_eq!(r["complete"], false);
+    let res = &r["results"][0];
+    assert_eq!(res["requested"], 400);
+    let finished = res["finished"].as_u64().unwrap();
+    assert!(finished < 400);
+    assert_eq!(res["episodes"].as_array().unwrap().len() as u64, finished);
+}
