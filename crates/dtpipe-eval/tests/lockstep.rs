@@ -1,0 +1,125 @@
+//! The lockstep loop's plumbing against real robosuite workers (needs the set-up's venv): with
+//! several slots stepping at once, each slot's action must reach that slot's env. A random
+//! agent's commanded position deltas are compared with how the end effector then moved.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use anyhow::Result;
+use dtpipe_core::RewardSpec;
+use dtpipe_envs::{EnvSetup, Info, Obs, WorkerConfig};
+use dtpipe_eval::{Agent, EpisodeStart, EvalPlan, Fleet, FleetConfig, evaluate};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn venv_python() -> PathBuf {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
+    assert!(
+        path.is_file(),
+        "these tests need the simulator venv at {}: run `bash scripts/setup.sh` first",
+        path.display()
+    );
+    path
+}
+
+/// Uniform random actions; remembers, per episode, each step's eef position and action.
+#[derive(Default)]
+struct RandomAgent {
+    rng: Option<ChaCha8Rng>,
+    slot_job: HashMap<usize, usize>,
+    /// job → [(eef position before the action, action)]
+    trace: HashMap<usize, Vec<([f64; 3], Vec<f64>)>>,
+    batch_sizes: Vec<usize>,
+}
+
+fn eef(obs: &Obs) -> [f64; 3] {
+    let p = &obs["robot0_eef_pos"];
+    [p[0], p[1], p[2]]
+}
+
+impl Agent for RandomAgent {
+    fn begin(&mut self, slot: usize, start: EpisodeStart, _obs: &Obs, _info: &Info) -> Result<()> {
+        self.slot_job.insert(slot, start.job);
+        self.trace.insert(start.job, Vec::new());
+        Ok(())
+    }
+
+    fn act(&mut self, slots: &[usize], obs: &[&Obs]) -> Result<Vec<Vec<f64>>> {
+        self.batch_sizes.push(slots.len());
+        let rng = self.rng.get_or_insert_with(|| ChaCha8Rng::seed_from_u64(9));
+        let mut out = Vec::new();
+        for (slot, o) in slots.iter().zip(obs) {
+            let mut a: Vec<f64> = (0..7).map(|_| rng.random_range(-1.0..1.0)).collect();
+            a[3..6].fill(0.0); // no rotation: keeps the arm in a plain workspace
+            let job = self.slot_job[slot];
+            self.trace.get_mut(&job).unwrap().push((eef(o), a.clone()));
+            out.push(a);
+        }
+        Ok(out)
+    }
+
+    fn observe(&mut self, _slot: usize, _reward: f32) -> Result<()> {
+        Ok(())
+    }
+
+    fn rtg(&self, _slot: usize) -> Option<f32> {
+        None
+    }
+}
+
+#[test]
+fn each_slot_steps_its_own_env_with_its_own_actions() {
+    let mut worker = WorkerConfig::new(venv_python());
+    worker.timeout = Duration::from_secs(60);
+    let fleet = Fleet::start(FleetConfig {
+        workers: 3,
+        worker,
+        setup: EnvSetup::Task("lift".into()),
+        faults: vec![],
+    })
+    .unwrap_or_else(|e| panic!("{e:#}"));
+    let plan = EvalPlan {
+        targets: vec![("none".into(), f32::NAN)],
+        episodes: 5,
+        horizon: 30,
+        seed: 1,
+        reward: RewardSpec::default(),
+        max_retries: 0,
+    };
+    let mut agent = RandomAgent::default();
+    let stop = AtomicBool::new(false);
+    let outcome =
+        evaluate(&fleet, &mut agent, &plan, &stop, &mut |_| {}).unwrap_or_else(|e| panic!("{e:#}"));
+    assert!(outcome.complete);
+    assert_eq!(outcome.env_steps, 5 * 30);
+    // Three slots: most rounds step several episodes in one batch.
+    assert!(
+        agent.batch_sizes.iter().any(|&b| b == 3),
+        "{:?}",
+        agent.batch_sizes
+    );
+
+    // Within each episode, the eef moves the way the previous action pushed it: OSC_POSE
+    // position deltas. If a slot's action went to another slot's env, this would be noise.
+    let (mut agree, mut total) = (0usize, 0usize);
+    for trace in agent.trace.values() {
+        assert_eq!(trace.len(), 30, "one recorded decision per step");
+        for pair in trace.windows(2) {
+            let ((before, action), (after, _)) = (&pair[0], &pair[1]);
+            for d in 0..3 {
+                if action[d].abs() > 0.3 {
+                    total += 1;
+                    agree += usize::from((after[d] - before[d]).signum() == action[d].signum());
+                }
+            }
+        }
+    }
+    let share = agree as f64 / total as f64;
+    eprintln!("eef moved with the action in {agree}/{total} cases");
+    assert!(
+        share > 0.8,
+        "eef moved with the action in {agree}/{total} cases"
+    );
+}

@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# Benchmark of `dtpipe eval` (release build): env steps/s with 1, 2, 4 and 8 env workers and a
+# small DT policy (K = 20, 2 training steps: the weights do not matter for speed, and a policy
+# that never succeeds runs every episode to the horizon, so each row steps the same number of
+# times), the policy's ms per batched step and its share of wall time; then the same number of
+# steps of the same env in one plain Python process (python/bench/env_steps.py).
+# Prints a Markdown table. Usage: scripts/bench_eval.sh [WORK_DIR]
+#   (EPISODES=N per row, default 16; HORIZON=N, default 100; WORKERS="1 2 4 8"; TASK=lift)
+set -euo pipefail
+repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$repo"
+work=${1:-out/bench-eval}
+episodes=${EPISODES:-16}
+horizon=${HORIZON:-100}
+workers=${WORKERS:-"1 2 4 8"}
+task=${TASK:-lift}
+mkdir -p "$work"
+export DTPIPE_LOG=warn
+load=$(cut -d' ' -f1-3 /proc/loadavg)
+
+bash scripts/setup.sh >&2
+cargo build --release --bin dtpipe >&2
+dtpipe=target/release/dtpipe
+py=.venv/bin/python
+
+if [ ! -f "$work/policy.onnx" ]; then
+  "$dtpipe" collect --task "$task" --tier ph --episodes 4 --output "$work/ph.hdf5" --overwrite >&2
+  "$dtpipe" collect --task "$task" --tier mg --episodes 4 --output "$work/mg.hdf5" --overwrite >&2
+  "$dtpipe" preprocess --input ph="$work/ph.hdf5" --input mg="$work/mg.hdf5" \
+    --output "$work/data" --context 20 --overwrite >&2
+  "$dtpipe" train --data "$work/data" --out "$work/run" --preset small --context 20 --steps 2 \
+    --batch 16 --warmup-steps 1 --eval-every 2 --overwrite >&2
+  "$dtpipe" export-onnx --run "$work/run" --output "$work/policy.onnx" >&2
+fi
+
+steps=$((episodes * horizon))
+echo "| workers | env steps | wall s | env steps/s | policy ms/step | policy share | retries |"
+echo "|---|---|---|---|---|---|---|"
+for w in $workers; do
+  "$dtpipe" eval --policy "$work/policy.onnx" --task "$task" --episodes "$episodes" \
+    --horizon "$horizon" --workers "$w" --target-rtg 10000 --report "$work/eval-w$w.json" \
+    --overwrite >/dev/null
+  "$py" - "$work/eval-w$w.json" <<'PY'
+import json, sys
+r = json.load(open(sys.argv[1]))
+t = r["throughput"]
+print(f"| {r['workers']} | {t['env_steps']} | {t['wall_s']:.1f} | {t['env_steps_per_s']:.0f} | "
+      f"{t['policy_ms_per_step']:.2f} | {100 * t['policy_share']:.1f}% | {r['faults']['retries']} |")
+PY
+done
+"$py" python/bench/env_steps.py --task "$task" --steps "$steps" --horizon "$horizon" --json \
+  2>/dev/null | "$py" -c '
+import json, sys
+r = json.loads(sys.stdin.read())
+print(f"| plain Python, 1 process | {r[\"steps\"]} | {r[\"wall_s\"]:.1f} | {r[\"steps_per_s\"]:.0f} | - | - | - |")'
+echo
+echo "machine: $(nproc) cores, load average before the run: $load"
