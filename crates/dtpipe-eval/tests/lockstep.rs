@@ -24,13 +24,16 @@ fn venv_python() -> PathBuf {
     path
 }
 
+/// One decision: the eef position before the action, and the action.
+type Decision = ([f64; 3], Vec<f64>);
+
 /// Uniform random actions; remembers, per episode, each step's eef position and action.
 #[derive(Default)]
 struct RandomAgent {
     rng: Option<ChaCha8Rng>,
     slot_job: HashMap<usize, usize>,
-    /// job → [(eef position before the action, action)]
-    trace: HashMap<usize, Vec<([f64; 3], Vec<f64>)>>,
+    /// job → its decisions, in order.
+    trace: HashMap<usize, Vec<Decision>>,
     batch_sizes: Vec<usize>,
 }
 
@@ -95,11 +98,7 @@ fn each_slot_steps_its_own_env_with_its_own_actions() {
     assert!(outcome.complete);
     assert_eq!(outcome.env_steps, 5 * 30);
     // Three slots: most rounds step several episodes in one batch.
-    assert!(
-        agent.batch_sizes.iter().any(|&b| b == 3),
-        "{:?}",
-        agent.batch_sizes
-    );
+    assert!(agent.batch_sizes.contains(&3), "{:?}", agent.batch_sizes);
 
     // Within each episode, the eef moves the way the previous action pushed it: OSC_POSE
     // position deltas. If a slot's action went to another slot's env, this would be noise.
