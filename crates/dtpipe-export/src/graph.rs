@@ -1,14 +1,30 @@
-//! The Decision Transformer as an ONNX graph, node for node the trainer's eval-mode forward pass
+//! The Decision Transformer as an ONNX graph, computing the trainer's eval-mode forward pass
 //! (`crates/dtpipe-train/src/model/`): normalization → embedding (+ position) → causal pre-norm
 //! blocks → final LayerNorm → head. Dropout is the identity at inference and does not appear.
 //!
 //! Choices made for the runtimes that load it: linear layers are `MatMul` by a pre-transposed
-//! weight plus `Add` (no `Gemm`, which wants rank 2); attention is written out (q·kᵀ, scale,
-//! additive mask, `Softmax`, ·v) with masked scores at −1e9, never −∞; shapes change with
-//! `Reshape` (0 copies a dim), never `Flatten` (which tract cannot type with two symbolic dims);
-//! the positional embedding's first `seq` rows and the causal mask's top-left `seq × seq` corner
-//! are `Slice`s of K-sized constants, with `seq` read by `Shape`; GELU is the erf
-//! form below opset 20 and the `Gelu` op from 20 on.
+//! weight plus `Add` (no `Gemm`, which wants rank 2); attention is written out with masked
+//! scores at −1e9, never −∞; shapes change with `Reshape` (0 copies a dim), never `Flatten`
+//! (which tract cannot type with two symbolic dims); the positional embedding's first `seq` rows
+//! and the causal mask's top-left `seq × seq` corner are `Slice`s of K-sized constants, with
+//! `seq` read by `Shape`; GELU is the erf form below opset 20 and the `Gelu` op from 20 on.
+//!
+//! Some equivalent rewrites make tract (the runtime) fast; each was measured on tract 0.23,
+//! where per-row reductions over short rows and broadcasting binary ops cost far more than
+//! whole-tensor elementwise ops and matrix products:
+//! - each LayerNorm's γ and β are folded into the linear layer that reads it (every LayerNorm
+//!   feeds one), and the scores' 1/√hd into the q projection, so no broadcast multiply or add
+//!   runs on activations;
+//! - the softmax over L ≤ K keys is `exp(s − rowmax(s))` with the row max from a `MaxPool`
+//!   whose single window spans the key axis, its argument clamped at −80 (masked entries come
+//!   out as ≈ 1.8e-35 rather than a subnormal, which CPUs compute slowly), the row sums from a
+//!   `MatMul` by a column of ones, and the division after the mix with v (tract's `Softmax`
+//!   spent ~35 ns per score on 20-long rows);
+//! - the attention bias and the position rows are expanded once to the full shape they are
+//!   added at, so every add is same-shape.
+//!
+//! Folding and the rewritten softmax round differently from the trainer; the export's own check
+//! and the parity tests hold the outputs to 1e-4 · max(1, |tch|).
 
 use anyhow::{Result, bail, ensure};
 use tract_onnx::pb;
@@ -19,6 +35,8 @@ use crate::run::{Checkpoint, Head, RunConfig};
 
 /// Added to masked attention scores (the trainer's `MASK_VALUE`).
 pub const MASK_VALUE: f32 = -1e9;
+/// Lower bound of `score − row max` before the softmax's `exp`.
+pub const EXP_FLOOR: f32 = -80.0;
 /// LayerNorm epsilon of the trainer (libtorch's default).
 pub const LAYER_NORM_EPS: f32 = 1e-5;
 /// The opsets the graph can be written for.
@@ -45,6 +63,12 @@ pub fn ir_version(opset: i64) -> i64 {
     }
 }
 
+/// A LayerNorm's elementwise affine part, folded into the linear layer that follows it.
+struct Affine {
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+}
+
 struct Net<'a> {
     b: Builder,
     ckpt: &'a Checkpoint,
@@ -62,25 +86,63 @@ impl Net<'_> {
         d_out_full: usize,
         rows: std::ops::Range<usize>,
     ) -> Result<String> {
+        self.linear_folded(x, module, name, d_in, d_out_full, rows, None, 1.0)
+    }
+
+    /// `(x ⊙ γ + β) · Wᵀ + b`, all times `scale`, as one `MatMul` + `Add`: the LayerNorm's
+    /// affine part (`pre` = (γ, β)) and a constant factor are folded into the weight and bias,
+    /// so `x` is the LayerNorm's plain normalized output. Folded in f64, then rounded to f32.
+    #[allow(clippy::too_many_arguments)]
+    fn linear_folded(
+        &mut self,
+        x: &str,
+        module: &str,
+        name: &str,
+        d_in: usize,
+        d_out_full: usize,
+        rows: std::ops::Range<usize>,
+        pre: Option<&Affine>,
+        scale: f64,
+    ) -> Result<String> {
         let w = self
             .ckpt
             .get(&format!("{module}.weight"), &[d_out_full, d_in])?;
         let bias = self.ckpt.get(&format!("{module}.bias"), &[d_out_full])?;
         let out = rows.len();
         let mut wt = vec![0.0f32; d_in * out];
+        let mut bt = vec![0.0f32; out];
         for (o, r) in rows.clone().enumerate() {
+            let row = &w.data[r * d_in..(r + 1) * d_in];
+            let mut b = f64::from(bias.data[r]);
             for i in 0..d_in {
-                wt[i * out + o] = w.data[r * d_in + i];
+                let mut wi = f64::from(row[i]);
+                if let Some(a) = pre {
+                    b += f64::from(a.beta[i]) * wi;
+                    wi *= f64::from(a.gamma[i]);
+                }
+                wt[i * out + o] = (wi * scale) as f32;
             }
+            bt[o] = (b * scale) as f32;
         }
         let wt = self.b.f32(&format!("{name}.weight_t"), &[d_in, out], &wt);
-        let bt = self
-            .b
-            .f32(&format!("{name}.bias"), &[out], &bias.data[rows]);
+        let bt = self.b.f32(&format!("{name}.bias"), &[out], &bt);
         let mm = self
             .b
             .op("MatMul", &format!("{name}.matmul"), &[x, &wt], vec![]);
         Ok(self.b.op("Add", name, &[&mm, &bt], vec![]))
+    }
+
+    /// Rows `rows` of the head's linear layer on the final LayerNorm's normalized output.
+    fn head_rows(
+        &mut self,
+        h: &str,
+        ln: &Affine,
+        name: &str,
+        d: usize,
+        head_out: usize,
+        rows: std::ops::Range<usize>,
+    ) -> Result<String> {
+        self.linear_folded(h, "head.linear", name, d, head_out, rows, Some(ln), 1.0)
     }
 
     fn linear(&mut self, x: &str, module: &str, d_in: usize, d_out: usize) -> Result<String> {
@@ -113,17 +175,25 @@ impl Net<'_> {
         self.b.op("Mul", name, &[&xh, &plus], vec![])
     }
 
-    fn layer_norm(&mut self, x: &str, module: &str, d: usize) -> Result<String> {
-        let w = self.ckpt.get(&format!("{module}.weight"), &[d])?;
-        let bias = self.ckpt.get(&format!("{module}.bias"), &[d])?;
-        let w = self.b.f32(&format!("{module}.weight"), &[d], &w.data);
-        let bias = self.b.f32(&format!("{module}.bias"), &[d], &bias.data);
-        Ok(self.b.op(
+    /// LayerNorm's normalization `(x − mean) / √(var + ε)` with unit scale and no bias; the
+    /// module's γ and β are returned, for the linear layer that reads it to fold in.
+    fn layer_norm(&mut self, x: &str, module: &str, d: usize) -> Result<(String, Affine)> {
+        let gamma = self
+            .ckpt
+            .get(&format!("{module}.weight"), &[d])?
+            .data
+            .clone();
+        let beta = self.ckpt.get(&format!("{module}.bias"), &[d])?.data.clone();
+        let ones = self
+            .b
+            .f32(&format!("{module}.unit_scale"), &[d], &vec![1.0; d]);
+        let y = self.b.op(
             "LayerNormalization",
             module,
-            &[x, &w, &bias],
+            &[x, &ones],
             vec![attr_int("axis", -1), attr_float("epsilon", LAYER_NORM_EPS)],
-        ))
+        );
+        Ok((y, Affine { gamma, beta }))
     }
 
     /// `min + (max − min) · (tanh(raw) + 1) / 2`.
@@ -148,22 +218,46 @@ impl Net<'_> {
         self.b.op("Reshape", name, &[x, &s], vec![])
     }
 
-    fn block(&mut self, h: &str, bias: &str, i: usize, c: &RunConfig) -> Result<String> {
+    /// One pre-norm block. `mask` holds the attention bias (`[B, 1, L, L]`) and, once block 0
+    /// has expanded it, the same bias at the scores' full shape `[B, H, L, L]`.
+    fn block(&mut self, h: &str, mask: &mut Mask, i: usize, c: &RunConfig) -> Result<String> {
         let m = &c.model;
         let (d, heads) = (m.d_model, m.heads);
         let hd = d / heads;
         let p = format!("blocks.{i}");
-        let a = self.layer_norm(h, &format!("{p}.ln_attention"), d)?;
+        let (a, ln) = self.layer_norm(h, &format!("{p}.ln_attention"), d)?;
         let qkv = format!("{p}.attention.qkv");
-        let q = self.linear_rows(&a, &qkv, &format!("{p}.attention.q"), d, 3 * d, 0..d)?;
-        let k = self.linear_rows(&a, &qkv, &format!("{p}.attention.k"), d, 3 * d, d..2 * d)?;
-        let v = self.linear_rows(
+        // q carries the 1/√hd of the scores.
+        let scale = 1.0 / (hd as f64).sqrt();
+        let q = self.linear_folded(
+            &a,
+            &qkv,
+            &format!("{p}.attention.q"),
+            d,
+            3 * d,
+            0..d,
+            Some(&ln),
+            scale,
+        )?;
+        let k = self.linear_folded(
+            &a,
+            &qkv,
+            &format!("{p}.attention.k"),
+            d,
+            3 * d,
+            d..2 * d,
+            Some(&ln),
+            1.0,
+        )?;
+        let v = self.linear_folded(
             &a,
             &qkv,
             &format!("{p}.attention.v"),
             d,
             3 * d,
             2 * d..3 * d,
+            Some(&ln),
+            1.0,
         )?;
         let split = [0, 0, heads as i64, hd as i64];
         let q = self.reshape(&q, &format!("{p}.attention.q_heads"), &split);
@@ -194,32 +288,80 @@ impl Net<'_> {
             &[&q, &kt],
             vec![],
         );
-        let scale = self.b.scalar(
-            &format!("{p}.attention.scale"),
-            (1.0 / (hd as f64).sqrt()) as f32,
-        );
-        let scaled = self.b.op(
-            "Mul",
-            &format!("{p}.attention.scaled"),
-            &[&scores, &scale],
-            vec![],
-        );
+        let bias = match &mask.full {
+            Some(full) => full.clone(),
+            None => {
+                let shape = self
+                    .b
+                    .op("Shape", "attention_bias.shape", &[&scores], vec![]);
+                let full = self.b.op(
+                    "Expand",
+                    "attention_bias.full",
+                    &[&mask.bias, &shape],
+                    vec![],
+                );
+                mask.full = Some(full.clone());
+                full
+            }
+        };
         let masked = self.b.op(
             "Add",
             &format!("{p}.attention.masked"),
-            &[&scaled, bias],
+            &[&scores, &bias],
+            vec![],
+        );
+        // softmax(masked) · v, written out: the row max by a MaxPool whose one window covers the
+        // whole key axis (kernel K, stride K, K − 1 of padding on the right, so any L ≤ K gives
+        // one output), exp(masked − max), and the row sum by a MatMul with a column of ones;
+        // the division comes after the mix, on [B, H, L, hd].
+        let k_len = m.context as i64;
+        let row_max = self.b.op(
+            "MaxPool",
+            &format!("{p}.attention.row_max"),
+            &[&masked],
+            vec![
+                attr_ints("kernel_shape", &[1, k_len]),
+                attr_ints("strides", &[1, k_len]),
+                attr_ints("pads", &[0, 0, 0, k_len - 1]),
+            ],
+        );
+        let centered = self.b.op(
+            "Sub",
+            &format!("{p}.attention.centered"),
+            &[&masked, &row_max],
+            vec![],
+        );
+        // Clamped so that masked entries come out as exp(−80) ≈ 1.8e-35 instead of a subnormal
+        // (CPUs compute those slowly): against the row's largest weight, 1, it changes nothing.
+        let floor = self.b.scalar(&format!("{p}.attention.floor"), EXP_FLOOR);
+        let centered = self.b.op(
+            "Max",
+            &format!("{p}.attention.clamped"),
+            &[&centered, &floor],
             vec![],
         );
         let weights = self.b.op(
-            "Softmax",
+            "Exp",
             &format!("{p}.attention.weights"),
-            &[&masked],
-            vec![attr_int("axis", -1)],
+            &[&centered],
+            vec![],
+        );
+        let row_sum = self.b.op(
+            "MatMul",
+            &format!("{p}.attention.row_sum"),
+            &[&weights, &mask.ones],
+            vec![],
         );
         let y = self.b.op(
             "MatMul",
-            &format!("{p}.attention.mix"),
+            &format!("{p}.attention.mix_unnormalized"),
             &[&weights, &v],
+            vec![],
+        );
+        let y = self.b.op(
+            "Div",
+            &format!("{p}.attention.mix"),
+            &[&y, &row_sum],
             vec![],
         );
         let y = self.b.op(
@@ -234,14 +376,24 @@ impl Net<'_> {
             .b
             .op("Add", &format!("{p}.attention_residual"), &[h, &y], vec![]);
 
-        let f = self.layer_norm(&h, &format!("{p}.ln_ff"), d)?;
-        let f = self.linear(&f, &format!("{p}.ff_in"), d, m.d_ff)?;
+        let (f, ln) = self.layer_norm(&h, &format!("{p}.ln_ff"), d)?;
+        let ff_in = format!("{p}.ff_in");
+        let f = self.linear_folded(&f, &ff_in, &ff_in, d, m.d_ff, 0..m.d_ff, Some(&ln), 1.0)?;
         let f = self.gelu(&f, &format!("{p}.ff_gelu"));
         let f = self.linear(&f, &format!("{p}.ff_out"), m.d_ff, d)?;
         Ok(self
             .b
             .op("Add", &format!("{p}.ff_residual"), &[&h, &f], vec![]))
     }
+}
+
+/// What every block's attention shares: the additive bias `[B, 1, L, L]`, the bias expanded to
+/// `[B, H, L, L]` (made by the first block, so no block adds with broadcasting), and a `[L, 1]`
+/// column of ones for the softmax's row sums.
+struct Mask {
+    bias: String,
+    full: Option<String>,
+    ones: String,
 }
 
 /// Builds the graph (nodes, initializers, typed inputs and outputs) of the run's network with
@@ -302,6 +454,14 @@ pub fn build_graph(c: &RunConfig, ckpt: &Checkpoint, opset: i64) -> Result<pb::G
         &[&table, &zero, &seq, &axis0],
         vec![],
     );
+    // Expanded to [B, L, d] first: tract adds same-shape tensors much faster than it broadcasts.
+    let h_shape = net.b.op("Shape", "embedding.shape", &[&h], vec![]);
+    let pos = net.b.op(
+        "Expand",
+        "embedding.position_full",
+        &[&pos, &h_shape],
+        vec![],
+    );
     let mut h = net.b.op("Add", "embedding", &[&h, &pos], vec![]);
 
     // The additive attention bias [B, 1, L, L]: 0 where key j ≤ query i and j is not padded,
@@ -335,10 +495,19 @@ pub fn build_graph(c: &RunConfig, ckpt: &Checkpoint, opset: i64) -> Result<pb::G
         vec![],
     );
 
+    let ones = net.b.f32("mask.ones_k", &[k, 1], &vec![1.0; k]);
+    let ones = net
+        .b
+        .op("Slice", "mask.ones", &[&ones, &zero, &seq, &axis0], vec![]);
+    let mut mask = Mask {
+        bias,
+        full: None,
+        ones,
+    };
     for i in 0..m.layers {
-        h = net.block(&h, &bias, i, c)?;
+        h = net.block(&h, &mut mask, i, c)?;
     }
-    let h = net.layer_norm(&h, "ln_final", d)?;
+    let (h, ln) = net.layer_norm(&h, "ln_final", d)?;
 
     // The head's parameters, each from its rows of the head's linear layer.
     let (mm, outputs) = (m.modes, output_names(head));
@@ -351,27 +520,12 @@ pub fn build_graph(c: &RunConfig, ckpt: &Checkpoint, opset: i64) -> Result<pb::G
     let out_info = match head {
         Head::Gmm => {
             let ma = mm * a;
-            let means =
-                net.linear_rows(&h, "head.linear", "head.means_flat", d, head_out, 0..ma)?;
+            let means = net.head_rows(&h, &ln, "head.means_flat", d, head_out, 0..ma)?;
             net.reshape(&means, "means", &[0, 0, mm as i64, a as i64]);
-            let raw = net.linear_rows(
-                &h,
-                "head.linear",
-                "head.log_stds_raw",
-                d,
-                head_out,
-                ma..2 * ma,
-            )?;
+            let raw = net.head_rows(&h, &ln, "head.log_stds_raw", d, head_out, ma..2 * ma)?;
             let bounded = net.bound_log_std(&raw, "head.log_stds_flat", lo, hi);
             net.reshape(&bounded, "log_stds", &[0, 0, mm as i64, a as i64]);
-            net.linear_rows(
-                &h,
-                "head.linear",
-                "logits",
-                d,
-                head_out,
-                2 * ma..2 * ma + mm,
-            )?;
+            net.head_rows(&h, &ln, "logits", d, head_out, 2 * ma..2 * ma + mm)?;
             vec![
                 vec![Dim::Fixed(mm), Dim::Fixed(a)],
                 vec![Dim::Fixed(mm), Dim::Fixed(a)],
@@ -379,14 +533,13 @@ pub fn build_graph(c: &RunConfig, ckpt: &Checkpoint, opset: i64) -> Result<pb::G
             ]
         }
         Head::Gaussian => {
-            net.linear_rows(&h, "head.linear", "mean", d, head_out, 0..a)?;
-            let raw =
-                net.linear_rows(&h, "head.linear", "head.log_std_raw", d, head_out, a..2 * a)?;
+            net.head_rows(&h, &ln, "mean", d, head_out, 0..a)?;
+            let raw = net.head_rows(&h, &ln, "head.log_std_raw", d, head_out, a..2 * a)?;
             net.bound_log_std(&raw, "log_std", lo, hi);
             vec![vec![Dim::Fixed(a)], vec![Dim::Fixed(a)]]
         }
         Head::Deterministic => {
-            let pre = net.linear_rows(&h, "head.linear", "head.action_pre", d, head_out, 0..a)?;
+            let pre = net.head_rows(&h, &ln, "head.action_pre", d, head_out, 0..a)?;
             net.b.op("Tanh", "action", &[&pre], vec![]);
             vec![vec![Dim::Fixed(a)]]
         }
