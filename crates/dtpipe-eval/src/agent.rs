@@ -229,3 +229,85 @@ impl Agent for ScriptedAgent {
         None
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use dtpipe_runtime::{HeadKind, ObsKey};
+
+    use super::*;
+
+    fn meta(keys: &[(&str, usize)]) -> PolicyMeta {
+        let mut offset = 0;
+        let obs_keys: Vec<ObsKey> = keys
+            .iter()
+            .map(|&(name, dim)| {
+                offset += dim;
+                ObsKey {
+                    name: name.into(),
+                    dim,
+                    offset: offset - dim,
+                }
+            })
+            .collect();
+        PolicyMeta {
+            format_version: 1,
+            dtpipe_version: "0.1.0".into(),
+            trained_with: "0.1.0".into(),
+            method: "dt".into(),
+            obs_dim: offset,
+            obs_keys,
+            action_dim: 7,
+            context: 3,
+            head: HeadKind::Gmm,
+            modes: 5,
+            target_returns: vec![0.0; 101],
+            reward: serde_json::Value::Null,
+            env_args: serde_json::Value::Null,
+            schedule: serde_json::Value::Null,
+            manifest_sha256: String::new(),
+            opset: 17,
+            raw: Default::default(),
+        }
+    }
+
+    fn env(keys: &[(&str, usize)]) -> BTreeMap<String, usize> {
+        keys.iter().map(|&(k, d)| (k.to_owned(), d)).collect()
+    }
+
+    #[test]
+    fn the_obs_vector_follows_the_policy_layout() {
+        let m = meta(&[("robot0_eef_pos", 3), ("object", 2)]);
+        let layout = ObsLayout::new(&m, &env(&[("object", 2), ("robot0_eef_pos", 3)])).unwrap();
+        let obs: Obs = [
+            ("object".to_owned(), vec![4.0, 5.0]),
+            ("robot0_eef_pos".to_owned(), vec![1.0, 2.0, 3.0]),
+            ("robot0_joint_pos".to_owned(), vec![9.0; 7]),
+        ]
+        .into_iter()
+        .collect();
+        assert_eq!(layout.flatten(&obs).unwrap(), vec![1.0, 2.0, 3.0, 4.0, 5.0]);
+        let short: Obs = [("robot0_eef_pos".to_owned(), vec![1.0, 2.0, 3.0])]
+            .into_iter()
+            .collect();
+        let e = format!("{:#}", layout.flatten(&short).unwrap_err());
+        assert!(e.contains("`object`"), "{e}");
+    }
+
+    #[test]
+    fn obs_keys_or_dims_the_env_lacks_are_named() {
+        let m = meta(&[
+            ("robot0_eef_pos", 3),
+            ("object", 10),
+            ("robot0_joint_vel", 7),
+        ]);
+        let e = ObsLayout::new(&m, &env(&[("robot0_eef_pos", 3), ("object", 14)])).unwrap_err();
+        let e = format!("{e:#}");
+        assert!(
+            e.contains("`object` has 14 values in the env, 10 in the policy")
+                && e.contains("`robot0_joint_vel` (7) is not an obs of the env"),
+            "{e}"
+        );
+    }
+}

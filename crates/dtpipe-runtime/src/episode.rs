@@ -250,7 +250,7 @@ impl Policy {
                 return Err(e);
             }
         };
-        let seq = episodes.iter().map(Episode::len).max().unwrap_or(1);
+        let seq = self.window_len(episodes);
         let mut actions = Vec::with_capacity(episodes.len());
         for (b, ep) in episodes.iter_mut().enumerate() {
             let position = b * seq + ep.len() - 1;
@@ -262,11 +262,21 @@ impl Policy {
         Ok(actions)
     }
 
+    /// The tokens every window of an `act_batch` is padded to: K with fixed-shape plans (one
+    /// plan serves every step), else the longest context.
+    fn window_len(&self, episodes: &[Episode]) -> usize {
+        if self.options().fixed_plans {
+            self.meta().context
+        } else {
+            episodes.iter().map(Episode::len).max().unwrap_or(1)
+        }
+    }
+
     fn forward_contexts(&self, episodes: &[Episode]) -> Result<Outputs> {
         let meta = self.meta();
         let (s, a) = (meta.obs_dim, meta.action_dim);
         let batch = episodes.len();
-        let seq = episodes.iter().map(Episode::len).max().unwrap_or(1);
+        let seq = self.window_len(episodes);
         let mut input = ForwardInput {
             batch,
             seq,

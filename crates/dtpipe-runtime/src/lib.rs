@@ -2,7 +2,9 @@
 //!
 //! [`Policy::load`] reads the file's metadata (`schemas/policy-onnx.md`), checks the graph
 //! against the contract and builds an optimized tract plan with symbolic batch and sequence
-//! length. An [`Episode`] keeps the last K observations, previous actions and returns-to-go;
+//! length; with [`PolicyOptions::fixed_plans`] (the default) it also keeps a plan with both
+//! fixed, one per batch size it runs, and pads `act` windows to K so that one plan serves every
+//! step. [`PolicyOptions::threads`] sets tract's matrix-product threads. An [`Episode`] keeps the last K observations, previous actions and returns-to-go;
 //! [`Policy::act`] adds an observation and returns an action (sampled from the head with the
 //! episode's seed, or its mode; tanh applied), [`Episode::observe_reward`] decrements the RTG,
 //! and [`Policy::act_batch`] steps many episodes in one forward pass.
@@ -17,4 +19,4 @@ pub mod rng;
 
 pub use episode::{ActionSelection, Episode, EpisodeOptions, TargetReturn, check_obs};
 pub use meta::{HeadKind, ObsKey, PolicyMeta};
-pub use policy::{ForwardInput, Output, Outputs, Policy};
+pub use policy::{ForwardInput, MAX_FIXED_PLANS, Output, Outputs, Policy, PolicyOptions};

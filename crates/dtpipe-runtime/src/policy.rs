@@ -1,9 +1,12 @@
 //! Loading a policy into an optimized tract plan and running its raw forward pass.
 
+use std::collections::HashMap;
 use std::path::Path;
+use std::sync::Mutex;
 
 use anyhow::{Context, Result, bail, ensure};
 use tract_onnx::pb;
+use tract_onnx::prelude::multithread::{self, Executor};
 use tract_onnx::prelude::*;
 
 use crate::meta::PolicyMeta;
@@ -44,30 +47,73 @@ impl Outputs {
 
 type Plan = Arc<TypedRunnableModel>;
 
-/// A loaded policy: its metadata and an optimized tract plan with symbolic batch and seq.
+/// The most batch sizes a policy keeps a fixed-shape plan for; other sizes run on the symbolic
+/// plan.
+pub const MAX_FIXED_PLANS: usize = 16;
+
+/// How a policy runs its graph.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PolicyOptions {
+    /// Threads for tract's matrix products (1: run on the calling thread only).
+    pub threads: usize,
+    /// Keep one plan with batch and seq fixed (seq = K) per batch size it is run with, built the
+    /// first time that size comes, and pad every `act` window to K tokens. Without it, every call
+    /// runs the plan with symbolic batch and seq, on windows as long as the longest one.
+    pub fixed_plans: bool,
+}
+
+impl Default for PolicyOptions {
+    fn default() -> Self {
+        Self {
+            threads: 1,
+            fixed_plans: true,
+        }
+    }
+}
+
+/// A loaded policy: its metadata, the graph's optimized plan with symbolic batch and seq, and
+/// the fixed-shape plans made so far.
 pub struct Policy {
     meta: PolicyMeta,
+    opts: PolicyOptions,
+    /// The decluttered graph with symbolic dims, from which fixed-shape plans are made.
+    model: TypedModel,
     plan: Plan,
+    /// Plans for seq = K, by batch size.
+    fixed: Mutex<HashMap<usize, Plan>>,
+    executor: Executor,
 }
 
 impl std::fmt::Debug for Policy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Policy").field("meta", &self.meta).finish()
+        f.debug_struct("Policy")
+            .field("meta", &self.meta)
+            .field("opts", &self.opts)
+            .finish()
     }
 }
 
 impl Policy {
     /// Reads `path` (an ONNX file from `dtpipe export-onnx`), checks its metadata and contract
-    /// and builds the plan.
+    /// and builds the plan, with the default options.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        Self::load_with(path, PolicyOptions::default())
+    }
+
+    pub fn load_with(path: impl AsRef<Path>, opts: PolicyOptions) -> Result<Self> {
         let path = path.as_ref();
         let bytes =
             std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-        Self::from_bytes(&bytes).with_context(|| format!("{}", path.display()))
+        Self::from_bytes_with(&bytes, opts).with_context(|| format!("{}", path.display()))
     }
 
     /// The same from the file's bytes.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        Self::from_bytes_with(bytes, PolicyOptions::default())
+    }
+
+    pub fn from_bytes_with(bytes: &[u8], opts: PolicyOptions) -> Result<Self> {
+        ensure!(opts.threads >= 1, "a policy needs at least one thread");
         let onnx = tract_onnx::onnx();
         let proto: pb::ModelProto = onnx
             .proto_model_for_read(&mut &bytes[..])
@@ -75,12 +121,56 @@ impl Policy {
         let meta = PolicyMeta::from_proto(&proto)?;
         let model = onnx
             .model_for_proto_model(&proto)
+            .and_then(|m| m.into_typed())
+            .and_then(|m| m.into_decluttered())
             .map_err(|e| anyhow::anyhow!("tract cannot load the graph: {e:?}"))?;
-        let plan = model
-            .into_optimized()
-            .and_then(|m| m.into_runnable())
-            .map_err(|e| anyhow::anyhow!("tract cannot optimize the graph: {e:?}"))?;
-        Ok(Self { meta, plan })
+        let plan = optimize(model.clone())?;
+        Ok(Self {
+            meta,
+            opts,
+            model,
+            plan,
+            fixed: Mutex::new(HashMap::new()),
+            executor: executor(opts.threads)?,
+        })
+    }
+
+    pub fn options(&self) -> PolicyOptions {
+        self.opts
+    }
+
+    /// The plan for `batch` windows of `seq` tokens: the fixed-shape one when `seq` is K (made
+    /// now if this batch size is new and there is room), else the symbolic one.
+    fn plan_for(&self, batch: usize, seq: usize) -> Result<Plan> {
+        if !self.opts.fixed_plans || seq != self.meta.context {
+            return Ok(self.plan.clone());
+        }
+        let mut fixed = self.fixed.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(plan) = fixed.get(&batch) {
+            return Ok(plan.clone());
+        }
+        if fixed.len() >= MAX_FIXED_PLANS {
+            return Ok(self.plan.clone());
+        }
+        let values = HashMap::from([
+            (self.model.sym("batch"), TDim::Val(batch as i64)),
+            (self.model.sym("seq"), TDim::Val(seq as i64)),
+        ]);
+        let model = self
+            .model
+            .set_symbols(&values)
+            .map_err(|e| anyhow::anyhow!("tract cannot fix batch {batch} × seq {seq}: {e:?}"))?;
+        let plan = optimize(model)?;
+        fixed.insert(batch, plan.clone());
+        Ok(plan)
+    }
+
+    /// Batch sizes with a fixed-shape plan so far.
+    pub fn fixed_batch_sizes(&self) -> Vec<usize> {
+        let fixed = self.fixed.lock().unwrap_or_else(|e| e.into_inner());
+        let mut sizes: Vec<usize> = fixed.keys().copied().collect();
+        sizes.sort_unstable();
+        sizes
     }
 
     pub fn meta(&self) -> &PolicyMeta {
@@ -114,10 +204,10 @@ impl Policy {
             Tensor::from_shape(&[b, l, 1], &input.rtg)?.into(),
             Tensor::from_shape(&[b, l], &input.pad_mask)?.into(),
         ];
-        let result = self
-            .plan
-            .run(tensors)
-            .map_err(|e| anyhow::anyhow!("tract failed to run the policy: {e:?}"))?;
+        let plan = self.plan_for(b, l)?;
+        let result =
+            multithread::multithread_tract_scope(self.executor.clone(), || plan.run(tensors))
+                .map_err(|e| anyhow::anyhow!("tract failed to run the policy: {e:?}"))?;
         let names = self.meta.head.outputs();
         if result.len() != names.len() {
             bail!(
@@ -143,4 +233,29 @@ impl Policy {
             .collect::<Result<Vec<_>>>()?;
         Ok(Outputs(outputs))
     }
+}
+
+fn optimize(model: TypedModel) -> Result<Plan> {
+    model
+        .into_optimized()
+        .and_then(|m| m.into_runnable())
+        .map_err(|e| anyhow::anyhow!("tract cannot optimize the graph: {e:?}"))
+}
+
+#[cfg(feature = "multithread")]
+fn executor(threads: usize) -> Result<Executor> {
+    Ok(if threads == 1 {
+        Executor::SingleThread
+    } else {
+        Executor::multithread_with_name(threads, "dtpipe-policy")
+    })
+}
+
+#[cfg(not(feature = "multithread"))]
+fn executor(threads: usize) -> Result<Executor> {
+    ensure!(
+        threads == 1,
+        "{threads} threads asked, but dtpipe-runtime was built without its `multithread` feature"
+    );
+    Ok(Executor::SingleThread)
 }

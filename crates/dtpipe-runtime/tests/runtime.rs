@@ -1,10 +1,14 @@
 //! The runtime on policies with random weights: the context at episode start and after K steps,
 //! RTG bookkeeping and target strategies, seeded sampling, the batch API against single
-//! episodes, and clear errors for bad files and bad observations.
+//! episodes, fixed-shape plans and threads against the symbolic plan, and clear errors for bad
+//! files and bad observations.
 
 mod common;
 
-use dtpipe_runtime::{ActionSelection, Episode, EpisodeOptions, HeadKind, Policy, TargetReturn};
+use dtpipe_runtime::{
+    ActionSelection, Episode, EpisodeOptions, HeadKind, MAX_FIXED_PLANS, Policy, PolicyOptions,
+    TargetReturn,
+};
 use prost::Message;
 
 fn obs(t: usize) -> Vec<f32> {
@@ -294,4 +298,100 @@ fn windows_longer_than_k_are_refused_by_forward() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("context is K = 2"), "{e}");
+}
+
+#[test]
+fn fixed_shape_plans_threads_and_the_symbolic_plan_agree() {
+    let bytes = common::bytes("gmm", 4);
+    let with = |threads, fixed_plans| {
+        Policy::from_bytes_with(
+            &bytes,
+            PolicyOptions {
+                threads,
+                fixed_plans,
+            },
+        )
+        .unwrap()
+    };
+    let symbolic = with(1, false);
+    let fixed = with(1, true);
+    let two_threads = with(2, true);
+    // Episodes that start together and one that starts later, so the windows are short, full
+    // and mixed; the fixed-shape policies pad every window to K.
+    let run = |p: &Policy| -> Vec<Vec<f32>> {
+        let mut eps: Vec<Episode> = (0..3).map(|i| p.episode(sample(i)).unwrap()).collect();
+        let mut actions = Vec::new();
+        for t in 0..7 {
+            let n = if t < 2 { 2 } else { 3 };
+            let observations: Vec<Vec<f32>> = (0..n).map(|i| obs(t + 5 * i)).collect();
+            let refs: Vec<&[f32]> = observations.iter().map(Vec::as_slice).collect();
+            actions.extend(p.act_batch(&mut eps[..n], &refs).unwrap());
+            let single = p.act(&mut eps[2], &obs(100 + t)).unwrap();
+            actions.push(single);
+        }
+        actions
+    };
+    let want = run(&symbolic);
+    for (name, p) in [("fixed", &fixed), ("two threads", &two_threads)] {
+        let got = run(p);
+        assert_eq!(got.len(), want.len());
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            for (x, y) in g.iter().zip(w) {
+                assert!((x - y).abs() < 1e-5, "{name}, action {i}: {g:?} vs {w:?}");
+            }
+        }
+    }
+    assert!(symbolic.fixed_batch_sizes().is_empty());
+    assert_eq!(fixed.fixed_batch_sizes(), vec![1, 2, 3]);
+
+    // Raw forward passes: a full window runs on a fixed plan, a shorter one on the symbolic one.
+    let input = |seq: usize| dtpipe_runtime::ForwardInput {
+        batch: 2,
+        seq,
+        obs: (0..2 * seq * 4).map(|i| (i as f32 * 0.1).sin()).collect(),
+        prev_action: vec![0.5; 2 * seq * 2],
+        rtg: vec![300.0; 2 * seq],
+        pad_mask: (0..2 * seq).map(|i| i == 2 * seq - 1).collect(),
+    };
+    for seq in [4, 2] {
+        let a = symbolic.forward(&input(seq)).unwrap();
+        let b = fixed.forward(&input(seq)).unwrap();
+        for (x, y) in a.0.iter().zip(&b.0) {
+            assert_eq!(x.shape, y.shape);
+            for (u, v) in x.data.iter().zip(&y.data) {
+                assert!(
+                    (u - v).abs() <= 1e-5 * u.abs().max(1.0),
+                    "seq {seq}: {u} vs {v}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn fixed_shape_plans_stop_at_the_cap_and_zero_threads_are_refused() {
+    let p = policy("deterministic", 2);
+    for batch in 1..=MAX_FIXED_PLANS + 2 {
+        let mut eps: Vec<Episode> = (0..batch)
+            .map(|i| p.episode(sample(i as u64)).unwrap())
+            .collect();
+        let observations: Vec<Vec<f32>> = (0..batch).map(obs).collect();
+        let refs: Vec<&[f32]> = observations.iter().map(Vec::as_slice).collect();
+        p.act_batch(&mut eps, &refs).unwrap();
+        p.act_batch(&mut eps, &refs).unwrap();
+    }
+    assert_eq!(
+        p.fixed_batch_sizes(),
+        (1..=MAX_FIXED_PLANS).collect::<Vec<_>>()
+    );
+    let e = Policy::from_bytes_with(
+        &common::bytes("gmm", 2),
+        PolicyOptions {
+            threads: 0,
+            fixed_plans: true,
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("at least one thread"), "{e}");
 }

@@ -24,21 +24,92 @@ pub fn target_returns() -> Vec<f32> {
     (0..=100).map(|i| 10.0 * i as f32).collect()
 }
 
+/// A network's sizes, and the obs keys whose dims add up to its obs dim.
+#[derive(Debug, Clone)]
+pub struct Sizes {
+    pub obs_keys: Vec<(&'static str, usize)>,
+    pub action_dim: usize,
+    pub d_model: usize,
+    pub d_ff: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub modes: usize,
+}
+
+impl Sizes {
+    /// The tests' toy network.
+    pub fn toy() -> Self {
+        Self {
+            obs_keys: vec![("robot0_eef_pos", 3), ("object", 1)],
+            action_dim: ACTION_DIM,
+            d_model: D,
+            d_ff: FF,
+            layers: LAYERS,
+            heads: HEADS,
+            modes: MODES,
+        }
+    }
+
+    /// A Lift-shaped network (19 obs dims, 7 action dims, 5 GMM modes) of the trainer's preset
+    /// `preset` (`tiny`, `small` or `large`; the sizes of `dtpipe-train`'s `Preset::sizes`).
+    pub fn lift(preset: &str) -> Self {
+        let (d_model, d_ff, layers, heads) = match preset {
+            "tiny" => (32, 64, 2, 2),
+            "small" => (200, 800, 3, 8),
+            "large" => (512, 2048, 4, 8),
+            other => panic!("unknown preset {other}"),
+        };
+        Self {
+            obs_keys: vec![
+                ("robot0_eef_pos", 3),
+                ("robot0_eef_quat", 4),
+                ("robot0_gripper_qpos", 2),
+                ("object", 10),
+            ],
+            action_dim: 7,
+            d_model,
+            d_ff,
+            layers,
+            heads,
+            modes: 5,
+        }
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.obs_keys.iter().map(|k| k.1).sum()
+    }
+}
+
 pub fn config(head: &str, context: usize) -> RunConfig {
-    let td = OBS_DIM + ACTION_DIM + 1;
+    config_sized(&Sizes::toy(), head, context)
+}
+
+pub fn config_sized(sizes: &Sizes, head: &str, context: usize) -> RunConfig {
+    let (obs_dim, action_dim) = (sizes.obs_dim(), sizes.action_dim);
+    let td = obs_dim + action_dim + 1;
     let mut std = vec![1.0f32; td];
     std[td - 1] = 300.0;
     let mut mean = vec![0.0f32; td];
     mean[td - 1] = 400.0;
+    let mut offset = 0;
+    let obs_keys: Vec<serde_json::Value> = sizes
+        .obs_keys
+        .iter()
+        .map(|&(name, dim)| {
+            offset += dim;
+            serde_json::json!({"name": name, "dim": dim, "offset": offset - dim})
+        })
+        .collect();
     serde_json::from_value(serde_json::json!({
         "format": "dtpipe-run",
         "format_version": 1,
         "dtpipe_version": "0.1.0",
         "method": "dt",
         "model": {
-            "obs_dim": OBS_DIM, "action_dim": ACTION_DIM, "token_dim": td, "context": context,
-            "d_model": D, "d_ff": FF, "layers": LAYERS, "heads": HEADS, "head": head,
-            "modes": MODES, "log_std_min": -5.0, "log_std_max": 2.0,
+            "obs_dim": obs_dim, "action_dim": action_dim, "token_dim": td, "context": context,
+            "d_model": sizes.d_model, "d_ff": sizes.d_ff, "layers": sizes.layers,
+            "heads": sizes.heads, "head": head, "modes": sizes.modes,
+            "log_std_min": -5.0, "log_std_max": 2.0,
             "use_prev_action": true, "use_rtg": true
         },
         "normalization": {"mean": mean, "std": std, "input_mask": vec![1.0f32; td]},
@@ -46,10 +117,7 @@ pub fn config(head: &str, context: usize) -> RunConfig {
                   "schedule": "constant"},
         "data": {
             "manifest_sha256": "ab".repeat(32),
-            "obs_keys": [
-                {"name": "robot0_eef_pos", "dim": 3, "offset": 0},
-                {"name": "object", "dim": 1, "offset": 3}
-            ],
+            "obs_keys": obs_keys,
             "reward": {"kind": "semi-sparse", "success_signal": "rewards",
                        "bonus_horizon": 500, "bonus_mode": "replace"},
             "env_args": {"ph": {"env_name": "Toy", "type": 1, "env_kwargs": {}}}
@@ -134,7 +202,11 @@ pub fn checkpoint(config: &RunConfig, seed: u64) -> Checkpoint {
 }
 
 pub fn model(head: &str, context: usize) -> pb::ModelProto {
-    let c = config(head, context);
+    model_sized(&Sizes::toy(), head, context)
+}
+
+pub fn model_sized(sizes: &Sizes, head: &str, context: usize) -> pb::ModelProto {
+    let c = config_sized(sizes, head, context);
     build_model(&c, &checkpoint(&c, 1), &ExportOptions::default()).expect("export")
 }
 
