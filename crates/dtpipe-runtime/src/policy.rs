@@ -1,4 +1,5 @@
-//! Loading a policy into an optimized tract plan and running its raw forward pass.
+//! Loading a policy into optimized tract plans (symbolic, and fixed-shape per batch size) and
+//! running its raw forward pass.
 
 use std::collections::HashMap;
 use std::path::Path;
