@@ -14,6 +14,8 @@ set -euo pipefail
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$repo"
 work=${1:-out/bench-runtime}
+mkdir -p "$work"
+work=$(cd "$work" && pwd) # cargo bench runs the bench in the crate's directory
 rounds=${ROUNDS:-3}
 iters=${ITERS:-200}
 threads=${THREADS:-"1 2"}
