@@ -150,7 +150,7 @@ fn a_trained_policy_is_evaluated_in_robosuite_and_reported() {
         assert!(row["seed"].as_u64().unwrap() >= 1 << 31, "{row}");
         let n = row["steps"].as_u64().unwrap();
         let success = row["success"].as_bool().unwrap();
-        assert!(n >= 1 && n <= 25 && (success || n == 25), "{row}");
+        assert!((1..=25).contains(&n) && (success || n == 25), "{row}");
         steps += n;
         // The RTG was decremented by exactly the shaped rewards.
         let ret = row["return"].as_f64().unwrap();
