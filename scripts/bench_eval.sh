@@ -49,9 +49,11 @@ print(f"| {r['workers']} | {t['env_steps']} | {t['wall_s']:.1f} | {t['env_steps_
 PY
 done
 "$py" python/bench/env_steps.py --task "$task" --steps "$steps" --horizon "$horizon" --json \
-  2>/dev/null | "$py" -c '
+  2>/dev/null >"$work/python.json"
+"$py" - "$work/python.json" <<'PY'
 import json, sys
-r = json.loads(sys.stdin.read())
-print(f"| plain Python, 1 process | {r[\"steps\"]} | {r[\"wall_s\"]:.1f} | {r[\"steps_per_s\"]:.0f} | - | - | - |")'
+r = json.load(open(sys.argv[1]))
+print(f"| plain Python, 1 process | {r['steps']} | {r['wall_s']:.1f} | {r['steps_per_s']:.0f} | - | - | - |")
+PY
 echo
 echo "machine: $(nproc) cores, load average before the run: $load"
