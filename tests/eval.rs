@@ -9,7 +9,7 @@ use std::process::{Command, Stdio};
 use std::sync::{Mutex, OnceLock};
 use std::time::Duration;
 
-use common::{dtpipe_err, dtpipe_ok, s};
+use common::{dtpipe_err, dtpipe_ok, interrupt, s};
 use serde_json::Value;
 
 /// Each evaluation starts simulator processes (~750 MB, seconds each): one test at a time.
@@ -305,11 +305,7 @@ fn ctrl_c_writes_a_partial_report() {
     // Long enough for the workers to start and some episodes to run on most machines; the
     // report must be a valid partial one whenever the interrupt lands.
     std::thread::sleep(Duration::from_secs(20));
-    let status = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(status.success());
+    interrupt(&child);
     let out = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(130), "{stderr}");

@@ -7,7 +7,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{dtpipe_err, dtpipe_ok, lift_all, s};
+use common::{dtpipe_err, dtpipe_ok, interrupt, lift_all, s};
 
 fn dataset(dir: &Path) -> std::path::PathBuf {
     let [ph, mh, mg] = lift_all(dir);
@@ -129,11 +129,7 @@ fn ctrl_c_saves_a_checkpoint() {
         assert!(Instant::now() < deadline, "training did not start");
         std::thread::sleep(Duration::from_millis(50));
     }
-    let status = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(status.success());
+    interrupt(&child);
     let out = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(130), "{stderr}");

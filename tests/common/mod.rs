@@ -32,6 +32,15 @@ pub fn dtpipe_err(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+/// Sends SIGINT (a terminal's Ctrl-C) to a running dtpipe.
+pub fn interrupt(child: &std::process::Child) {
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .expect("kill runs");
+    assert!(status.success(), "kill -INT {} failed", child.id());
+}
+
 pub fn synth(dir: &Path, name: &str, tier: Tier, demos: usize, seed: u64) -> PathBuf {
     let path = dir.join(name);
     synthetic::write(&path, SyntheticConfig { tier, demos, seed }, false).expect("synthetic file");

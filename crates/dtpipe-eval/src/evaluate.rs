@@ -143,25 +143,27 @@ pub fn evaluate(
     }
     let begun = Instant::now();
     let total = plan.jobs();
-    let mut queue: VecDeque<(usize, usize)> = (0..total).map(|j| (j, 0)).collect();
-    let mut slots: Vec<SlotState> = (0..fleet.workers()).map(|_| SlotState::Idle).collect();
-    let mut rows: Vec<Option<EpisodeRow>> = vec![None; total];
-    let mut counters = Progress {
-        total,
-        ..Progress::default()
+    let mut books = Books {
+        queue: (0..total).map(|j| (j, 0)).collect(),
+        slots: (0..fleet.workers()).map(|_| SlotState::Idle).collect(),
+        rows: vec![None; total],
+        counters: Progress {
+            total,
+            ..Progress::default()
+        },
     };
     let mut act_time = Duration::ZERO;
     let mut act_calls = 0u64;
-    progress(&counters);
+    progress(&books.counters);
 
     loop {
         if stop.load(Ordering::Relaxed) {
             break;
         }
         // Idle slots take the next episode.
-        for (slot, state) in slots.iter_mut().enumerate() {
+        for (slot, state) in books.slots.iter_mut().enumerate() {
             if matches!(state, SlotState::Idle)
-                && let Some((job, retries)) = queue.pop_front()
+                && let Some((job, retries)) = books.queue.pop_front()
             {
                 let start = plan.start(job);
                 fleet.reset(slot, job, start.seed)?;
@@ -174,7 +176,7 @@ pub fn evaluate(
                 });
             }
         }
-        if slots.iter().all(|s| matches!(s, SlotState::Idle)) {
+        if books.slots.iter().all(|s| matches!(s, SlotState::Idle)) {
             break;
         }
 
@@ -182,18 +184,9 @@ pub fn evaluate(
         // finished reset. Then take in whatever else has already arrived.
         let mut stopped = false;
         loop {
-            let stepping = slots
-                .iter()
-                .filter(|s| matches!(s, SlotState::Stepping(_)))
-                .count();
-            let ready = slots
-                .iter()
-                .filter(|s| matches!(s, SlotState::Ready(..)))
-                .count();
-            let resetting = slots
-                .iter()
-                .filter(|s| matches!(s, SlotState::Resetting(_)))
-                .count();
+            let stepping = books.count(|s| matches!(s, SlotState::Stepping(_)));
+            let ready = books.count(|s| matches!(s, SlotState::Ready(..)));
+            let resetting = books.count(|s| matches!(s, SlotState::Resetting(_)));
             if stepping == 0 && (ready > 0 || resetting == 0) {
                 break;
             }
@@ -202,35 +195,20 @@ pub fn evaluate(
                 break;
             }
             if let Some(reply) = fleet.recv(Duration::from_millis(100))? {
-                handle(
-                    reply,
-                    &mut slots,
-                    &mut rows,
-                    &mut queue,
-                    &mut counters,
-                    agent,
-                    plan,
-                )?;
+                books.handle(reply, agent, plan)?;
             }
         }
         if stopped {
             break;
         }
         while let Some(reply) = fleet.try_recv() {
-            handle(
-                reply,
-                &mut slots,
-                &mut rows,
-                &mut queue,
-                &mut counters,
-                agent,
-                plan,
-            )?;
+            books.handle(reply, agent, plan)?;
         }
-        progress(&counters);
+        progress(&books.counters);
 
         // One batched decision for every episode that has its observation.
-        let ready: Vec<usize> = slots
+        let ready: Vec<usize> = books
+            .slots
             .iter()
             .enumerate()
             .filter(|(_, s)| matches!(s, SlotState::Ready(..)))
@@ -241,7 +219,7 @@ pub fn evaluate(
         }
         let obs: Vec<&Obs> = ready
             .iter()
-            .map(|&i| match &slots[i] {
+            .map(|&i| match &books.slots[i] {
                 SlotState::Ready(_, obs) => obs,
                 _ => unreachable!("filtered to ready slots"),
             })
@@ -251,103 +229,125 @@ pub fn evaluate(
         act_time += started.elapsed();
         act_calls += 1;
         for (&slot, action) in ready.iter().zip(actions) {
-            let state = std::mem::replace(&mut slots[slot], SlotState::Idle);
+            let state = std::mem::replace(&mut books.slots[slot], SlotState::Idle);
             let SlotState::Ready(run, _) = state else {
                 unreachable!("filtered to ready slots")
             };
             fleet.step(slot, run.start.job, run.steps, action)?;
-            slots[slot] = SlotState::Stepping(run);
+            books.slots[slot] = SlotState::Stepping(run);
         }
     }
 
-    let complete = rows.iter().all(Option::is_some);
-    progress(&counters);
+    let complete = books.rows.iter().all(Option::is_some);
+    progress(&books.counters);
     Ok(Outcome {
-        rows,
+        rows: books.rows,
         complete,
         wall: begun.elapsed(),
-        env_steps: counters.env_steps,
+        env_steps: books.counters.env_steps,
         act_time,
         act_calls,
-        retries: counters.retries,
+        retries: books.counters.retries,
         restarts: fleet.restarts(),
     })
 }
 
-fn handle(
-    reply: crate::fleet::Reply,
-    slots: &mut [SlotState],
-    rows: &mut [Option<EpisodeRow>],
-    queue: &mut VecDeque<(usize, usize)>,
-    counters: &mut Progress,
-    agent: &mut dyn Agent,
-    plan: &EvalPlan,
-) -> Result<()> {
-    let slot = reply.slot;
-    let state = std::mem::replace(&mut slots[slot], SlotState::Idle);
-    let run = match state {
-        SlotState::Resetting(run) | SlotState::Stepping(run) if run.start.job == reply.job => run,
-        _ => bail!(
-            "env slot {slot} answered for episode {} it was not running",
-            reply.job
-        ),
-    };
-    let event = match reply.outcome {
-        Ok(event) => event,
-        Err(error) => {
-            if run.retries >= plan.max_retries {
-                return Err(error.context(format!(
-                    "evaluation episode {} (seed {}) failed {} times; giving up",
-                    run.start.job,
-                    run.start.seed,
-                    run.retries + 1
-                )));
-            }
-            tracing::warn!(
-                "episode {} (seed {}) is re-run after a worker fault: {error:#}",
-                run.start.job,
-                run.start.seed
-            );
-            counters.retries += 1;
-            // The slot's next request starts a fresh worker; the episode goes first in line.
-            queue.push_front((run.start.job, run.retries + 1));
-            return Ok(());
-        }
-    };
-    match event {
-        Event::Reset { obs, info } => {
-            agent
-                .begin(slot, run.start, &obs, &info)
-                .with_context(|| format!("starting evaluation episode {}", run.start.job))?;
-            slots[slot] = SlotState::Ready(run, obs);
-        }
-        Event::Step(step) => {
-            let mut run = run;
-            run.steps += 1;
-            counters.env_steps += 1;
-            let reward = run.tracker.step(step.reward as f32, step.success);
-            run.episode_return += reward;
-            agent.observe(slot, reward)?;
-            if step.success || run.steps >= plan.horizon {
-                let conditioned = agent.rtg(slot).is_some();
-                rows[run.start.job] = Some(EpisodeRow {
-                    episode: run.start.job % plan.episodes,
-                    seed: run.start.seed,
-                    success: step.success,
-                    steps: run.steps,
-                    episode_return: run.episode_return,
-                    target_rtg: conditioned.then_some(run.start.target_return),
-                    final_rtg: agent.rtg(slot),
-                    retries: run.retries,
-                });
-                counters.done += 1;
-                counters.successes += usize::from(step.success);
-            } else {
-                slots[slot] = SlotState::Ready(run, step.obs);
-            }
-        }
+/// The loop's bookkeeping: what each slot is doing, the episodes waiting (job, re-runs so
+/// far), the finished rows and the progress counters.
+struct Books {
+    slots: Vec<SlotState>,
+    queue: VecDeque<(usize, usize)>,
+    rows: Vec<Option<EpisodeRow>>,
+    counters: Progress,
+}
+
+impl Books {
+    fn count(&self, pred: impl Fn(&SlotState) -> bool) -> usize {
+        self.slots.iter().filter(|s| pred(s)).count()
     }
-    Ok(())
+
+    /// Takes in one reply: a fresh episode becomes ready, a step is booked (and may finish
+    /// the episode), a failure re-queues the episode or, out of re-runs, fails the run.
+    fn handle(
+        &mut self,
+        reply: crate::fleet::Reply,
+        agent: &mut dyn Agent,
+        plan: &EvalPlan,
+    ) -> Result<()> {
+        let Books {
+            slots,
+            queue,
+            rows,
+            counters,
+        } = self;
+        let slot = reply.slot;
+        let state = std::mem::replace(&mut slots[slot], SlotState::Idle);
+        let run = match state {
+            SlotState::Resetting(run) | SlotState::Stepping(run) if run.start.job == reply.job => {
+                run
+            }
+            _ => bail!(
+                "env slot {slot} answered for episode {} it was not running",
+                reply.job
+            ),
+        };
+        let event = match reply.outcome {
+            Ok(event) => event,
+            Err(error) => {
+                if run.retries >= plan.max_retries {
+                    return Err(error.context(format!(
+                        "evaluation episode {} (seed {}) failed {} times; giving up",
+                        run.start.job,
+                        run.start.seed,
+                        run.retries + 1
+                    )));
+                }
+                tracing::warn!(
+                    "episode {} (seed {}) is re-run after a worker fault: {error:#}",
+                    run.start.job,
+                    run.start.seed
+                );
+                counters.retries += 1;
+                // The slot's next request starts a fresh worker; the episode goes first in line.
+                queue.push_front((run.start.job, run.retries + 1));
+                return Ok(());
+            }
+        };
+        match event {
+            Event::Reset { obs, info } => {
+                agent
+                    .begin(slot, run.start, &obs, &info)
+                    .with_context(|| format!("starting evaluation episode {}", run.start.job))?;
+                slots[slot] = SlotState::Ready(run, obs);
+            }
+            Event::Step(step) => {
+                let mut run = run;
+                run.steps += 1;
+                counters.env_steps += 1;
+                let reward = run.tracker.step(step.reward as f32, step.success);
+                run.episode_return += reward;
+                agent.observe(slot, reward)?;
+                if step.success || run.steps >= plan.horizon {
+                    let conditioned = agent.rtg(slot).is_some();
+                    rows[run.start.job] = Some(EpisodeRow {
+                        episode: run.start.job % plan.episodes,
+                        seed: run.start.seed,
+                        success: step.success,
+                        steps: run.steps,
+                        episode_return: run.episode_return,
+                        target_rtg: conditioned.then_some(run.start.target_return),
+                        final_rtg: agent.rtg(slot),
+                        retries: run.retries,
+                    });
+                    counters.done += 1;
+                    counters.successes += usize::from(step.success);
+                } else {
+                    slots[slot] = SlotState::Ready(run, step.obs);
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]
