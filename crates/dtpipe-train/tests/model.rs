@@ -213,7 +213,12 @@ fn loss_ignores_padded_positions() {
     let actions = Tensor::rand([1, K as i64, A as i64], (Kind::Float, Device::Cpu)) * 0.5;
     let loss = out.loss(&actions, &pad).double_value(&[]);
     let per = to_f64(&out.per_position_loss(&actions));
-    assert!((loss - (per[0] + per[1]) / 2.0).abs() < 1e-5);
+    // f32 sums: the tolerance scales with the loss (a Gaussian NLL of random actions can be ~10²).
+    let expected = (per[0] + per[1]) / 2.0;
+    assert!(
+        (loss - expected).abs() < 1e-5 * expected.abs().max(1.0),
+        "loss {loss} vs mean of the two valid positions {expected}"
+    );
     let wild = actions.copy();
     let _ = wild.narrow(1, 2, 4).fill_(0.99);
     assert_eq!(out.loss(&wild, &pad).double_value(&[]), loss);
