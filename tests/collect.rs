@@ -155,6 +155,11 @@ fn ph_lift_collects_reads_preprocesses_and_replays() {
     let stdout = dtpipe_ok(&["collect", "--replay", s(&out)]);
     assert!(stdout.contains("every step within tolerance"), "{stdout}");
     assert!(stdout.contains(&format!("{total} steps")), "{stdout}");
+    // ...bit for bit, since collection steps in the sim the stored model XML compiles to.
+    assert!(
+        stdout.contains(&format!("{total} of {total} steps replay exactly")),
+        "{stdout}"
+    );
     // ...and catches a step whose action does not produce the recorded next state.
     tamper(&again, "demo_1", 10);
     let err = dtpipe(&["collect", "--replay", s(&again)]);
@@ -232,6 +237,45 @@ fn mh_masks_and_mg_fixed_length_rollouts() {
         assert!(*a.dones.last().unwrap());
     }
     assert_eq!(file.masks().keys().collect::<Vec<_>>(), ["train", "valid"]);
+}
+
+/// Can's grasp and carry are contact-heavy: the steps where a sim rebuilt from the stored XML
+/// diverged from the one a reset built, before collection stepped in the rebuilt one.
+#[test]
+fn a_can_demo_replays_exactly() {
+    require_venv();
+    let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("can_ph.hdf5");
+    dtpipe_ok(&[
+        "collect",
+        "--task",
+        "can",
+        "--tier",
+        "ph",
+        "--episodes",
+        "1",
+        "--workers",
+        "1",
+        "--seed",
+        "3",
+        "--output",
+        s(&out),
+    ]);
+    let file = RobomimicFile::open(&out).unwrap();
+    let steps = file
+        .read_demo("demo_0", &keys(&file, "demo_0"))
+        .unwrap()
+        .len;
+    assert!(
+        steps > 50,
+        "a Can demo grasps, carries and places ({steps} steps)"
+    );
+    let stdout = dtpipe_ok(&["collect", "--replay", s(&out), "--workers", "1"]);
+    assert!(
+        stdout.contains(&format!("{steps} of {steps} steps replay exactly")),
+        "{stdout}"
+    );
 }
 
 #[test]

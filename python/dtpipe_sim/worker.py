@@ -301,9 +301,24 @@ class SimWorker:
         seed = req.get("seed")
         if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0 or seed >= 2**64:
             raise RequestError("'reset' needs 'seed', an integer in [0, 2^64)")
+        rebuild = req.get("rebuild", False)
+        if not isinstance(rebuild, bool):
+            raise RequestError("'rebuild' must be true or false")
         self._seed(seed)
         env.reset()
-        return {"obs": self._obs(), "state": self._state(), "model_xml": env.sim.model.get_xml()}
+        xml = env.sim.model.get_xml()
+        if rebuild:
+            # The saved XML holds the compiled model's numbers rounded, so a sim compiled from
+            # it (as every replay builds one) differs from this one in the last digits, enough
+            # to move contact steps. Continue in that sim, from the same state, so that the
+            # episode recorded is the one a replay of its model_file reproduces exactly.
+            state = env.sim.get_state().flatten()
+            env.reset_from_xml_string(env.edit_model_xml(xml))
+            env.sim.reset()
+            env.sim.set_state_from_flattened(state)
+            env.sim.forward()
+            self._resync_controllers(None, None)
+        return {"obs": self._obs(), "state": self._state(), "model_xml": xml}
 
     def op_reset_to(self, req):
         env = self._require_env()

@@ -32,9 +32,9 @@ def assert_serving(client):
     assert client.request("ping") == {"ok": True, "protocol": 1}
 
 
-def rollout(client, seed, steps, rng):
+def rollout(client, seed, steps, rng, rebuild=False):
     """Random-action episode whose gripper closes and opens, with all that replay needs."""
-    first = client.call("reset", seed=seed)
+    first = client.call("reset", seed=seed, rebuild=rebuild)
     states, actions, grips, next_obs = [first["state"]], [], [[0.0]], []
     for t in range(steps):
         action = np.clip(rng.normal(0.0, 0.5, 7), -1, 1)
@@ -71,6 +71,7 @@ def test_ping_and_ops_before_make():
         (b'{"op": "step", "action": "fast"}', "list of numbers"),
         (b'{"op": "reset"}', "'seed'"),
         (b'{"op": "reset", "seed": -1}', "'seed'"),
+        (b'{"op": "reset", "seed": 1, "rebuild": "yes"}', "'rebuild'"),
         (b'{"op": "reset_to", "state": [0.0, 1.0]}', "has 2 values"),
         (b'{"op": "make", "task": "stack"}', "unknown task"),
     ],
@@ -208,6 +209,27 @@ def test_one_step_replay_matches_next_state(lift_worker):
     assert worst_state < REPLAY_TOL
     # Joint accelerations amplify state differences by about 1/dt; the rest is ~1e-6.
     assert worst_obs < 100 * REPLAY_TOL
+
+
+def test_rebuilt_reset_makes_every_step_replay_exactly(lift_worker):
+    """After a reset with `rebuild`, the episode runs in the sim its model_xml compiles to, so
+    reset_to + step, in order and with the model rebuilt at the first step only (MuJoCo's
+    solver warm start, held by no state, then carries over as it did while recording),
+    reproduce each recorded state and obs bit for bit."""
+    plain = lift_worker.call("reset", seed=24)
+    xml, states, actions, grips, next_obs = rollout(
+        lift_worker, 24, 30, np.random.default_rng(3), rebuild=True
+    )
+    # The same episode start: the rebuild changes the sim, not the state or the model file.
+    assert states[0] == plain["state"] and xml == plain["model_xml"]
+    for t in range(30):
+        model = {"model_xml": xml} if t == 0 else {}
+        lift_worker.call(
+            "reset_to", state=states[t], initial_state=states[0], gripper_action=grips[t], **model
+        )
+        step = lift_worker.call("step", action=actions[t])
+        assert step["state"] == states[t + 1], f"step {t}"
+        assert step["obs"] == next_obs[t], f"step {t}"
 
 
 def test_replay_without_gripper_resync_diverges(lift_worker):

@@ -324,6 +324,20 @@ fn report_replay(path: &Path, demos: &[String], all: &[(usize, StepError)]) -> R
         "  next obs max abs error:                      {}  (tolerance {OBS_TOLERANCE:e})",
         percentiles(obs)
     );
+    // dtpipe's own files step in the sim their model_file compiles to, so they replay exactly;
+    // files recorded in a sim built another way (robomimic's) only within tolerance.
+    let exact = all
+        .iter()
+        .filter(|(_, e)| {
+            e.state.is_none_or(|s| s == 0.0)
+                && e.object_velocity.is_none_or(|v| v == 0.0)
+                && e.obs == 0.0
+        })
+        .count();
+    println!(
+        "  {exact} of {} steps replay exactly (every state and obs value equal)",
+        all.len()
+    );
     let mut worst_key: BTreeMap<&str, f64> = BTreeMap::new();
     for (_, e) in all {
         let w = worst_key.entry(&e.obs_key).or_insert(0.0);

@@ -179,7 +179,9 @@ fn push_obs(series: &mut ObsSeries, obs: &Obs) {
 
 /// One rollout from env seed `seed`.
 pub fn rollout(worker: &mut Worker, spec: &EpisodeSpec, seed: u64) -> Result<Episode> {
-    let reset = worker.reset(seed)?;
+    // In the sim the stored model XML compiles to, as every replay builds it (see the
+    // protocol's `rebuild`): a recorded step then replays bit for bit.
+    let reset = worker.reset_rebuilt(seed)?;
     let info = worker.info()?;
     let mut controller = controllers::make_controller(
         spec.task,

@@ -9,14 +9,21 @@
 //! `g_0 = 0`, `g_{t+1} = clip(g_t + speed · sign(a_t[6]), -1, 1)` with `speed` from the
 //! worker's `info` (0.2), sent as `[-g, g]` (`[0.0]` at a fresh reset).
 //!
-//! Tolerances: [`STATE_TOLERANCE`] on the max abs error of qpos and of the robot's qvel,
-//! [`OBJECT_VELOCITY_TOLERANCE`] on the velocities of free joints (loose objects), and
-//! [`OBS_TOLERANCE`] on the max abs obs error. Most steps replay to ~1e-7–1e-6 (`robot0_joint_acc` to ~4e-5, as accelerations
-//! amplify small state differences), but a contact-rich step can reach ~1e-4 (1.3e-4 measured
-//! at a Can grasp), presumably because MuJoCo's solver warm-start is not part of the flattened
-//! state robomimic stores. The state tolerance, 1e-3, sits above that and below the replay
-//! faults it must catch: a wrong nullspace target (no `initial_state`, ~5e-3 per the worker
-//! protocol), a wrong gripper ramp (~0.1), a changed action.
+//! Files `dtpipe collect` writes replay exactly: every state and obs value equal. Collection
+//! steps in the sim the stored `model_file` compiles to (the protocol's `reset` with
+//! `rebuild`), and the replay goes through a demo's steps in order, rebuilding the model at the
+//! first only, so MuJoCo's solver warm start (held by no flattened state) carries over as it
+//! did while recording.
+//!
+//! Files recorded in the sim a reset built (robomimic's way) differ from their own
+//! `model_file` in its rounded digits. For them the tolerances: [`STATE_TOLERANCE`] on the max
+//! abs error of qpos and of the robot's qvel, [`OBJECT_VELOCITY_TOLERANCE`] on the velocities
+//! of free joints (loose objects), and [`OBS_TOLERANCE`] on the max abs obs error. Most such
+//! steps replay to ~1e-7–1e-6 (`robot0_joint_acc` to ~4e-5, as accelerations amplify small
+//! state differences), contact-rich ones to ~1e-4 in qpos and up to ~1 in a free object's
+//! velocity. The state tolerance, 1e-3, sits above that and below the replay faults it must
+//! catch: a wrong nullspace target (no `initial_state`, ~5e-3 per the worker protocol), a
+//! wrong gripper ramp (~0.1), a changed action.
 
 use anyhow::{Context, Result, bail};
 
@@ -26,8 +33,8 @@ use crate::worker::{ResetTo, Worker};
 /// Largest allowed max-abs error between the replayed and the recorded next state: every qpos
 /// and the qvel of every joint that is not a free joint.
 pub const STATE_TOLERANCE: f64 = 1e-3;
-/// Largest allowed max-abs error of a free joint's velocities (a loose object's). At contacts
-/// these depend on solver state that robomimic's flattened states do not hold (measured up to
+/// Largest allowed max-abs error of a free joint's velocities (a loose object's). In a file
+/// recorded outside its own `model_file`'s sim these move most at contacts (measured up to
 /// 0.17 on noisy Can mg rollouts, while every qpos of the same steps replayed within 1.4e-4);
 /// the positions they integrate to are held to [`STATE_TOLERANCE`] at the same step.
 pub const OBJECT_VELOCITY_TOLERANCE: f64 = 1.0;

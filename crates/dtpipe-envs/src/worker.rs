@@ -497,6 +497,16 @@ impl Worker {
         self.typed("reset", v)
     }
 
+    /// [`reset`](Self::reset), then go on in a sim compiled from the reply's `model_xml`, as a
+    /// replay of it builds (the protocol's `rebuild`): what follows replays exactly.
+    pub fn reset_rebuilt(&mut self, seed: u64) -> Result<ResetReply, WorkerError> {
+        let v = self.call(
+            "reset",
+            json!({"op": "reset", "seed": seed, "rebuild": true}),
+        )?;
+        self.typed("reset", v)
+    }
+
     /// Restores a state (see the protocol's `reset_to`); returns the obs there.
     pub fn reset_to(&mut self, request: &ResetTo) -> Result<Obs, WorkerError> {
         let mut r = json!({"op": "reset_to", "state": request.state});
