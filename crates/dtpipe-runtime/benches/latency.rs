@@ -9,8 +9,11 @@
 //! ```text
 //! cargo bench -p dtpipe-runtime --bench latency [--features bench-tch] -- [--preset small,large]
 //!     [--context 3,20] [--batch 1,8] [--threads 1,2] [--iters 200] [--warmup 20]
-//!     [--symbolic] [--write-models DIR] [--json]
+//!     [--symbolic] [--write-models DIR] [--json] [--profile]
 //! ```
+//!
+//! `--profile` instead prints, per config and batch, where the fixed-shape plan's time goes:
+//! milliseconds per forward pass by tract op, over `--iters` passes (single-threaded).
 //!
 //! `--symbolic` also times the policy with `fixed_plans` off (one plan with symbolic batch and
 //! seq). One line (or JSON object) per framework, config and thread count: median, min and p90
@@ -35,6 +38,7 @@ struct Args {
     symbolic: bool,
     write_models: Option<PathBuf>,
     json: bool,
+    profile: bool,
 }
 
 fn list<T>(v: &str, parse: impl Fn(&str) -> T) -> Vec<T> {
@@ -52,6 +56,7 @@ fn parse_args() -> Args {
         symbolic: false,
         write_models: None,
         json: false,
+        profile: false,
     };
     let mut bench_mode = false;
     let mut it = std::env::args().skip(1);
@@ -67,6 +72,7 @@ fn parse_args() -> Args {
             "--symbolic" => a.symbolic = true,
             "--write-models" => a.write_models = Some(PathBuf::from(value())),
             "--json" => a.json = true,
+            "--profile" => a.profile = true,
             // cargo bench passes --bench to harness=false targets; `cargo test --all-targets`
             // runs them without it, and then a few steps of a tiny policy show the bench works.
             "--bench" => bench_mode = true,
@@ -211,8 +217,102 @@ fn report(
     }
 }
 
+/// Milliseconds per forward pass by op, for the plan `Policy` makes for `batch` windows of K
+/// tokens (the same tract calls: typed → decluttered → batch and seq fixed → optimized).
+fn profile(bytes: &[u8], k: usize, batch: usize, args: &Args) -> Vec<(String, f64)> {
+    use std::collections::BTreeMap;
+    use tract_onnx::prelude::*;
+
+    let model = tract_onnx::onnx()
+        .model_for_read(&mut &bytes[..])
+        .and_then(|m| m.into_typed())
+        .and_then(|m| m.into_decluttered())
+        .expect("typed model");
+    let values = std::collections::HashMap::from([
+        (model.sym("batch"), TDim::Val(batch as i64)),
+        (model.sym("seq"), TDim::Val(k as i64)),
+    ]);
+    let plan = model
+        .set_symbols(&values)
+        .and_then(|m| m.into_optimized())
+        .and_then(|m| m.into_runnable())
+        .expect("plan");
+    let facts = plan.model().input_outlets().expect("inputs").to_vec();
+    let inputs: TVec<TValue> = facts
+        .iter()
+        .map(|o| {
+            let fact = plan.model().outlet_fact(*o).expect("fact");
+            let shape: Vec<usize> = fact
+                .shape
+                .as_concrete()
+                .expect("concrete input shape")
+                .to_vec();
+            if fact.datum_type == bool::datum_type() {
+                Tensor::from_shape(&shape, &vec![false; shape.iter().product()])
+            } else {
+                let n: usize = shape.iter().product();
+                let v: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37).sin()).collect();
+                Tensor::from_shape(&shape, &v)
+            }
+            .expect("input")
+            .into()
+        })
+        .collect();
+    let mut by_op: BTreeMap<String, f64> = BTreeMap::new();
+    let by_node = std::env::var_os("PROFILE_NODES").is_some();
+    let plan = std::sync::Arc::new(plan);
+    let mut state = tract_onnx::tract_core::plan::SimpleState::new(&plan).expect("state");
+    for i in 0..args.warmup + args.iters {
+        let timed = i >= args.warmup;
+        state
+            .run_plan_with_eval(inputs.clone(), |ctx, op_state, node, input| {
+                let t = Instant::now();
+                let out = tract_onnx::tract_core::plan::eval(ctx, op_state, node, input);
+                if timed {
+                    let key = if by_node {
+                        format!("{} {}", node.op().name(), node.name)
+                    } else {
+                        node.op().name().to_string()
+                    };
+                    *by_op.entry(key).or_default() += t.elapsed().as_secs_f64() * 1e3;
+                }
+                out
+            })
+            .expect("run");
+    }
+    let mut rows: Vec<(String, f64)> = by_op
+        .into_iter()
+        .map(|(op, ms)| (op, ms / args.iters as f64))
+        .collect();
+    rows.sort_by(|a, b| b.1.total_cmp(&a.1));
+    rows
+}
+
+fn print_profile(args: &Args) {
+    for preset in &args.presets {
+        let sizes = common::Sizes::lift(preset);
+        for &k in &args.contexts {
+            let bytes = common::model_sized(&sizes, "gmm", k).encode_to_vec();
+            for &batch in &args.batches {
+                let rows = profile(&bytes, k, batch, args);
+                let total: f64 = rows.iter().map(|r| r.1).sum();
+                println!("\n{preset} K={k} batch {batch}: {total:.3} ms per pass in ops");
+                println!("| op | ms | share |");
+                println!("|---|---:|---:|");
+                for (op, ms) in rows {
+                    println!("| {op} | {ms:.3} | {:.0}% |", 100.0 * ms / total);
+                }
+            }
+        }
+    }
+}
+
 fn main() {
     let args = parse_args();
+    if args.profile {
+        print_profile(&args);
+        return;
+    }
     if !args.json {
         println!(
             "| framework | preset | K | batch | threads | ms (median) | ms (min) | ms (p90) |"

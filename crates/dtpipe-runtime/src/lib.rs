@@ -4,7 +4,9 @@
 //! against the contract and builds an optimized tract plan with symbolic batch and sequence
 //! length; with [`PolicyOptions::fixed_plans`] (the default) it also keeps a plan with both
 //! fixed, one per batch size it runs, and pads `act` windows to K so that one plan serves every
-//! step. [`PolicyOptions::threads`] sets tract's matrix-product threads. An [`Episode`] keeps the last K observations, previous actions and returns-to-go;
+//! step. [`PolicyOptions::threads`] lets a batch run in parts on that many threads (a single
+//! window on tract's multithreaded matrix products). An [`Episode`] keeps the last K
+//! observations, previous actions and returns-to-go;
 //! [`Policy::act`] adds an observation and returns an action (sampled from the head with the
 //! episode's seed, or its mode; tanh applied), [`Episode::observe_reward`] decrements the RTG,
 //! and [`Policy::act_batch`] steps many episodes in one forward pass.

@@ -55,7 +55,11 @@ pub const MAX_FIXED_PLANS: usize = 16;
 /// How a policy runs its graph.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PolicyOptions {
-    /// Threads for tract's matrix products (1: run on the calling thread only).
+    /// Threads a forward pass may use (1: the calling thread only). A batch of at least two
+    /// windows is cut into `threads` parts of consecutive windows, each run on its own thread
+    /// with its own plan; a single window runs on tract's multithreaded matrix products. The
+    /// parts' outputs are the rows the whole batch would give (every window is computed
+    /// independently of the others).
     pub threads: usize,
     /// Keep one plan with batch and seq fixed (seq = K) per batch size it is run with, built the
     /// first time that size comes, and pad every `act` window to K tokens. Without it, every call
@@ -180,6 +184,33 @@ impl Policy {
 
     /// Runs the graph on a batch of windows.
     pub fn forward(&self, input: &ForwardInput) -> Result<Outputs> {
+        self.check_input(input)?;
+        let parts = self.opts.threads.min(input.batch);
+        if parts < 2 {
+            return self.run(input, &self.executor);
+        }
+        // Why parts, not tract's threads: a policy's matrix products are small (a `small` K = 20
+        // batch of 8 has ~0.2 ms ones), too short to split well, while windows are independent.
+        let chunks = split_batch(input, parts, self.meta.obs_dim, self.meta.action_dim);
+        let single = Executor::SingleThread;
+        let results: Vec<Result<Outputs>> = std::thread::scope(|scope| {
+            let (first, rest) = chunks.split_first().expect("at least two parts");
+            let handles: Vec<_> = rest
+                .iter()
+                .map(|chunk| scope.spawn(|| self.run(chunk, &single)))
+                .collect();
+            let mut results = vec![self.run(first, &single)];
+            results.extend(handles.into_iter().map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| bail!("a policy thread panicked"))
+            }));
+            results
+        });
+        let parts = results.into_iter().collect::<Result<Vec<_>>>()?;
+        Ok(concat_batches(parts))
+    }
+
+    fn check_input(&self, input: &ForwardInput) -> Result<()> {
         let (b, l) = (input.batch, input.seq);
         let (s, a) = (self.meta.obs_dim, self.meta.action_dim);
         ensure!(b > 0 && l > 0, "empty batch ({b} × {l})");
@@ -199,6 +230,13 @@ impl Policy {
             input.rtg.len(),
             input.pad_mask.len()
         );
+        Ok(())
+    }
+
+    /// One plan run on the calling thread (tract's matrix products on `executor`).
+    fn run(&self, input: &ForwardInput, executor: &Executor) -> Result<Outputs> {
+        let (b, l) = (input.batch, input.seq);
+        let (s, a) = (self.meta.obs_dim, self.meta.action_dim);
         let tensors: TVec<TValue> = tvec![
             Tensor::from_shape(&[b, l, s], &input.obs)?.into(),
             Tensor::from_shape(&[b, l, a], &input.prev_action)?.into(),
@@ -206,9 +244,8 @@ impl Policy {
             Tensor::from_shape(&[b, l], &input.pad_mask)?.into(),
         ];
         let plan = self.plan_for(b, l)?;
-        let result =
-            multithread::multithread_tract_scope(self.executor.clone(), || plan.run(tensors))
-                .map_err(|e| anyhow::anyhow!("tract failed to run the policy: {e:?}"))?;
+        let result = multithread::multithread_tract_scope(executor.clone(), || plan.run(tensors))
+            .map_err(|e| anyhow::anyhow!("tract failed to run the policy: {e:?}"))?;
         let names = self.meta.head.outputs();
         if result.len() != names.len() {
             bail!(
@@ -234,6 +271,40 @@ impl Policy {
             .collect::<Result<Vec<_>>>()?;
         Ok(Outputs(outputs))
     }
+}
+
+/// `input` cut into `parts` batches of consecutive windows, sizes differing by at most one.
+fn split_batch(input: &ForwardInput, parts: usize, s: usize, a: usize) -> Vec<ForwardInput> {
+    let (b, l) = (input.batch, input.seq);
+    let mut start = 0;
+    (0..parts)
+        .map(|p| {
+            let n = b / parts + usize::from(p < b % parts);
+            let rows = start..start + n;
+            start += n;
+            ForwardInput {
+                batch: n,
+                seq: l,
+                obs: input.obs[rows.start * l * s..rows.end * l * s].to_vec(),
+                prev_action: input.prev_action[rows.start * l * a..rows.end * l * a].to_vec(),
+                rtg: input.rtg[rows.start * l..rows.end * l].to_vec(),
+                pad_mask: input.pad_mask[rows.start * l..rows.end * l].to_vec(),
+            }
+        })
+        .collect()
+}
+
+/// The parts' outputs joined along the batch axis (outputs are row-major with batch first).
+fn concat_batches(parts: Vec<Outputs>) -> Outputs {
+    let mut parts = parts.into_iter();
+    let mut joined = parts.next().expect("at least one part");
+    for part in parts {
+        for (into, from) in joined.0.iter_mut().zip(part.0) {
+            into.shape[0] += from.shape[0];
+            into.data.extend_from_slice(&from.data);
+        }
+    }
+    joined
 }
 
 fn optimize(model: TypedModel) -> Result<Plan> {

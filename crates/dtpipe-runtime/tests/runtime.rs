@@ -343,6 +343,8 @@ fn fixed_shape_plans_threads_and_the_symbolic_plan_agree() {
     }
     assert!(symbolic.fixed_batch_sizes().is_empty());
     assert_eq!(fixed.fixed_batch_sizes(), vec![1, 2, 3]);
+    // Two threads cut batches of 2 and 3 into parts of 1 and 2 windows.
+    assert_eq!(two_threads.fixed_batch_sizes(), vec![1, 2]);
 
     // Raw forward passes: a full window runs on a fixed plan, a shorter one on the symbolic one.
     let input = |seq: usize| dtpipe_runtime::ForwardInput {
@@ -355,16 +357,65 @@ fn fixed_shape_plans_threads_and_the_symbolic_plan_agree() {
     };
     for seq in [4, 2] {
         let a = symbolic.forward(&input(seq)).unwrap();
-        let b = fixed.forward(&input(seq)).unwrap();
-        for (x, y) in a.0.iter().zip(&b.0) {
-            assert_eq!(x.shape, y.shape);
-            for (u, v) in x.data.iter().zip(&y.data) {
-                assert!(
-                    (u - v).abs() <= 1e-5 * u.abs().max(1.0),
-                    "seq {seq}: {u} vs {v}"
-                );
-            }
+        for other in [&fixed, &two_threads] {
+            let b = other.forward(&input(seq)).unwrap();
+            assert_close(&a, &b, &format!("seq {seq}"));
         }
+    }
+}
+
+fn assert_close(a: &dtpipe_runtime::Outputs, b: &dtpipe_runtime::Outputs, what: &str) {
+    assert_eq!(a.0.len(), b.0.len());
+    for (x, y) in a.0.iter().zip(&b.0) {
+        assert_eq!((&x.name, &x.shape), (&y.name, &y.shape), "{what}");
+        for (u, v) in x.data.iter().zip(&y.data) {
+            assert!(
+                (u - v).abs() <= 1e-5 * u.abs().max(1.0),
+                "{what}, {}: {u} vs {v}",
+                x.name
+            );
+        }
+    }
+}
+
+#[test]
+fn a_batch_cut_into_uneven_parts_gives_the_whole_batch_rows() {
+    let bytes = common::bytes("gmm", 3);
+    let with = |threads| {
+        Policy::from_bytes_with(
+            &bytes,
+            PolicyOptions {
+                threads,
+                fixed_plans: true,
+            },
+        )
+        .unwrap()
+    };
+    let (b, l) = (5, 3);
+    // Windows of different lengths, so a part boundary cannot hide a row mix-up.
+    let input = dtpipe_runtime::ForwardInput {
+        batch: b,
+        seq: l,
+        obs: (0..b * l * 4).map(|i| (i as f32 * 0.37).sin()).collect(),
+        prev_action: (0..b * l * 2).map(|i| (i as f32 * 0.11).cos()).collect(),
+        rtg: (0..b * l).map(|i| 100.0 + i as f32).collect(),
+        pad_mask: (0..b * l).map(|i| i % l >= 1 + (i / l) % l).collect(),
+    };
+    let whole = with(1).forward(&input).unwrap();
+    for threads in [2, 3, 8] {
+        let p = with(threads);
+        assert_close(
+            &whole,
+            &p.forward(&input).unwrap(),
+            &format!("{threads} threads"),
+        );
+        let parts = threads.min(b);
+        let mut sizes: Vec<usize> = (0..parts)
+            .map(|i| b / parts + usize::from(i < b % parts))
+            .collect();
+        sizes.sort_unstable();
+        sizes.dedup();
+        assert_eq!(p.fixed_batch_sizes(), sizes, "{threads} threads");
     }
 }
 
