@@ -127,6 +127,7 @@ fn a_trained_policy_is_evaluated_in_robosuite_and_reported() {
     assert_eq!(r["task"], "lift");
     assert_eq!(r["agent"]["kind"], "policy");
     assert_eq!(r["agent"]["selection"], "sample");
+    assert_eq!(r["agent"]["threads"], 2, "--policy-threads defaults to 2");
     // The env was rebuilt from the first source's recorded env_args.
     assert_eq!(r["env_source"], "ph");
     assert_eq!(r["env_args"]["env_name"], "Lift");
@@ -209,11 +210,14 @@ fn a_sweep_writes_one_result_per_target_and_a_figure() {
         "--sweep-rtg",
         "p0:p100:3",
         "--mode",
+        "--policy-threads",
+        "1",
         "--report",
         s(&report_path),
     ]);
     let r = read(&report_path);
     assert_eq!(r["agent"]["selection"], "mode");
+    assert_eq!(r["agent"]["threads"], 1);
     let results = r["results"].as_array().unwrap();
     let targets: Vec<&str> = results
         .iter()

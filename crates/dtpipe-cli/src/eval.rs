@@ -75,6 +75,10 @@ pub struct Args {
     /// Re-runs allowed per episode after worker faults.
     #[arg(long, default_value_t = 3)]
     max_retries: usize,
+    /// Threads of one policy step: the batch of live episodes runs in that many parts at once.
+    /// The workers wait for their actions meanwhile, so their cores are free.
+    #[arg(long, default_value_t = 2)]
+    policy_threads: usize,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -144,6 +148,7 @@ pub fn run(args: Args) -> Result<()> {
         task: args.task.map(Task::from),
         worker_timeout: Duration::from_secs_f64(args.timeout),
         max_retries: args.max_retries,
+        policy_threads: args.policy_threads,
         faults: Vec::new(),
     };
 

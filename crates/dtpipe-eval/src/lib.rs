@@ -29,7 +29,7 @@ use anyhow::{Context, Result, bail, ensure};
 use dtpipe_core::RewardSpec;
 use dtpipe_envs::controllers::Task;
 use dtpipe_envs::{EnvSetup, WorkerConfig};
-use dtpipe_runtime::{ActionSelection, Policy, PolicyMeta};
+use dtpipe_runtime::{ActionSelection, Policy, PolicyMeta, PolicyOptions};
 use serde_json::Value;
 
 pub use agent::{Agent, EpisodeStart, ObsLayout, PolicyAgent, ScriptedAgent};
@@ -68,6 +68,9 @@ pub struct EvalOptions {
     pub task: Option<Task>,
     pub worker_timeout: Duration,
     pub max_retries: usize,
+    /// Threads of one policy step. The lockstep loop runs the policy while every worker waits
+    /// for its action, so the cores the workers use are free then.
+    pub policy_threads: usize,
     /// Faults to inject (tests of the recovery path).
     pub faults: Vec<InjectedFault>,
 }
@@ -133,7 +136,17 @@ pub fn run(
             targets,
             env_source,
         } => {
-            let policy = Policy::load(path)?;
+            ensure!(
+                opts.policy_threads >= 1,
+                "--policy-threads must be at least 1"
+            );
+            let policy = Policy::load_with(
+                path,
+                PolicyOptions {
+                    threads: opts.policy_threads,
+                    fixed_plans: true,
+                },
+            )?;
             let meta = policy.meta();
             let (tag, env_args) = choose_env_args(meta, env_source.as_deref())
                 .with_context(|| path.display().to_string())?;
@@ -194,6 +207,7 @@ pub fn run(
                         .into(),
                     ),
                     skill: None,
+                    threads: Some(opts.policy_threads),
                 },
                 task: task.name().into(),
                 env_source: Some(tag),
@@ -229,6 +243,7 @@ pub fn run(
                     policy: None,
                     selection: None,
                     skill: Some(skill.clone()),
+                    threads: None,
                 },
                 task: task.name().into(),
                 env_source: None,

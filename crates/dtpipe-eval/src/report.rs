@@ -26,6 +26,8 @@ pub struct AgentInfo {
     pub selection: Option<String>,
     /// The controller's skill preset (scripted only).
     pub skill: Option<String>,
+    /// Threads of one policy step (`PolicyOptions::threads`; policy only).
+    pub threads: Option<usize>,
 }
 
 /// The episodes run at one target return.

@@ -33,6 +33,7 @@ fn options(episodes: usize, faults: Vec<InjectedFault>) -> EvalOptions {
         task: Some(Task::Lift),
         worker_timeout: Duration::from_secs(8),
         max_retries: 2,
+        policy_threads: 1,
         faults,
     }
 }
