@@ -10,8 +10,12 @@ use dtpipe_runtime::{ForwardInput, Outputs, Policy};
 use serde_json::json;
 use tch::{Device, Kind, Tensor};
 
-/// Largest allowed |tract − tch| relative to max(1, |tch|).
-pub const TOLERANCE: f64 = 1e-4;
+/// Largest allowed |tract − tch| relative to max(1, |tch|). Not tighter: both are float32, and
+/// libtorch's own outputs moved by up to 2.5e-4 when an input moved by one rounding step (a
+/// 2-step policy's export was refused at 1.02e-4 on a `log_stds` value, whose tanh squashing
+/// scales differences by half its range); a wrong graph (a lost mask, a mis-folded LayerNorm)
+/// is off by far more.
+pub const TOLERANCE: f64 = 1e-3;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -211,8 +215,8 @@ mod tests {
 
     #[test]
     fn compare_is_relative_above_one_and_absolute_below() {
-        assert!(compare("x", 1, &[1000.0, 0.5], &[1000.05, 0.500_05]).unwrap() <= TOLERANCE);
-        let e = compare("logits", 3, &[0.5], &[0.5002])
+        assert!(compare("x", 1, &[1000.0, 0.5], &[1000.5, 0.5005]).unwrap() <= TOLERANCE);
+        let e = compare("logits", 3, &[0.5], &[0.5012])
             .unwrap_err()
             .to_string();
         assert!(
