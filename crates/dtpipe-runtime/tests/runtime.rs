@@ -399,7 +399,8 @@ fn a_batch_cut_into_uneven_parts_gives_the_whole_batch_rows() {
         obs: (0..b * l * 4).map(|i| (i as f32 * 0.37).sin()).collect(),
         prev_action: (0..b * l * 2).map(|i| (i as f32 * 0.11).cos()).collect(),
         rtg: (0..b * l).map(|i| 100.0 + i as f32).collect(),
-        pad_mask: (0..b * l).map(|i| i % l >= 1 + (i / l) % l).collect(),
+        // Row r holds 1 + r mod l valid tokens.
+        pad_mask: (0..b * l).map(|i| i % l > (i / l) % l).collect(),
     };
     let whole = with(1).forward(&input).unwrap();
     for threads in [2, 3, 8] {
