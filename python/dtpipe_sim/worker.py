@@ -225,6 +225,12 @@ class SimWorker:
     def _state(self):
         return _floats(self.env.sim.get_state().flatten())
 
+    def _compile_model(self, xml):
+        """Rebuild the sim from a model XML as robomimic's reset_to does (edit_model_xml
+        re-points asset paths at this robosuite install)."""
+        self.env.reset_from_xml_string(self.env.edit_model_xml(xml))
+        self.env.sim.reset()
+
     def _gripper_action(self):
         robot = self.env.robots[0]
         return _floats(robot.gripper["right"].current_action)
@@ -313,8 +319,7 @@ class SimWorker:
             # to move contact steps. Continue in that sim, from the same state, so that the
             # episode recorded is the one a replay of its model_file reproduces exactly.
             state = env.sim.get_state().flatten()
-            env.reset_from_xml_string(env.edit_model_xml(xml))
-            env.sim.reset()
+            self._compile_model(xml)
             env.sim.set_state_from_flattened(state)
             env.sim.forward()
             self._resync_controllers(None, None)
@@ -345,8 +350,7 @@ class SimWorker:
                 raise RequestError("'model_xml' must be a non-empty string")
             # robomimic's procedure: reset, then rebuild the sim from the stored model.
             env.reset()
-            env.reset_from_xml_string(env.edit_model_xml(xml))
-            env.sim.reset()
+            self._compile_model(xml)
         expected = env.sim.get_state().flatten().shape[0]
         if state.shape[0] != expected:
             raise RequestError(f"'state' has {state.shape[0]} values; this env's state has {expected}")

@@ -403,19 +403,14 @@ fn a_batch_cut_into_uneven_parts_gives_the_whole_batch_rows() {
         pad_mask: (0..b * l).map(|i| i % l > (i / l) % l).collect(),
     };
     let whole = with(1).forward(&input).unwrap();
-    for threads in [2, 3, 8] {
+    // Part sizes with a plan: 5 windows on 2 threads → 3 + 2, on 3 → 2 + 2 + 1, on 8 → 5 × 1.
+    for (threads, sizes) in [(2, vec![2, 3]), (3, vec![1, 2]), (8, vec![1])] {
         let p = with(threads);
         assert_close(
             &whole,
             &p.forward(&input).unwrap(),
             &format!("{threads} threads"),
         );
-        let parts = threads.min(b);
-        let mut sizes: Vec<usize> = (0..parts)
-            .map(|i| b / parts + usize::from(i < b % parts))
-            .collect();
-        sizes.sort_unstable();
-        sizes.dedup();
         assert_eq!(p.fixed_batch_sizes(), sizes, "{threads} threads");
     }
 }
