@@ -24,7 +24,7 @@ fn require_venv() {
     );
 }
 
-/// collect (Lift ph 3 + mg 2) → preprocess (K = 3) → train (4 steps) → export, once per test
+/// collect (Lift ph 3 + mg 2) → preprocess (K = 1 and 3) → train (4 steps) → export, once per test
 /// binary. Returns the directory and the policy file.
 fn policy() -> &'static (tempfile::TempDir, PathBuf) {
     static POLICY: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
@@ -61,7 +61,7 @@ fn policy() -> &'static (tempfile::TempDir, PathBuf) {
             "--output",
             s(&d("data")),
             "--context",
-            "3",
+            "1,3",
         ]);
         dtpipe_ok(&[
             "train",
@@ -236,6 +236,86 @@ fn a_sweep_writes_one_result_per_target_and_a_figure() {
     assert_eq!(seeds(&results[0]), seeds(&results[2]));
     let png = std::fs::read(dir.path().join("sweep.png")).unwrap();
     assert_eq!(&png[..4], b"\x89PNG");
+}
+
+/// A behaviour-cloning policy reads no return: it is run once, its target reported as `none`
+/// with no RTG, and a target sweep is refused rather than run the same episodes again.
+#[test]
+fn a_policy_trained_without_returns_is_reported_without_a_target() {
+    let (dir, _) = policy();
+    let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let d = |name: &str| dir.path().join(name);
+    dtpipe_ok(&[
+        "train",
+        "--data",
+        s(&d("data")),
+        "--out",
+        s(&d("run-bc")),
+        "--method",
+        "bc",
+        "--preset",
+        "tiny",
+        "--steps",
+        "2",
+        "--batch",
+        "16",
+        "--warmup-steps",
+        "1",
+        "--eval-every",
+        "2",
+        "--threads",
+        "1",
+    ]);
+    let onnx = d("bc.onnx");
+    dtpipe_ok(&[
+        "export-onnx",
+        "--run",
+        s(&d("run-bc")),
+        "--output",
+        s(&onnx),
+    ]);
+    let report_path = d("bc.json");
+    let out = dtpipe_ok(&[
+        "eval",
+        "--policy",
+        s(&onnx),
+        "--episodes",
+        "2",
+        "--workers",
+        "2",
+        "--horizon",
+        "6",
+        "--report",
+        s(&report_path),
+    ]);
+    assert!(out.contains("none") && !out.contains("p95"), "{out}");
+    let r = read(&report_path);
+    assert_eq!(r["policy"]["method"], "bc");
+    let results = r["results"].as_array().unwrap();
+    assert_eq!(results.len(), 1);
+    assert_eq!(results[0]["target"], "none");
+    assert!(results[0]["target_rtg"].is_null(), "{}", results[0]);
+    for row in results[0]["episodes"].as_array().unwrap() {
+        assert!(
+            row["target_rtg"].is_null() && row["final_rtg"].is_null(),
+            "{row}"
+        );
+    }
+    let sweep = d("bc-sweep.json");
+    let err = dtpipe_err(&[
+        "eval",
+        "--policy",
+        s(&onnx),
+        "--sweep-rtg",
+        "p0:p100:3",
+        "--report",
+        s(&sweep),
+    ]);
+    assert!(
+        err.contains("without returns") && err.contains("3 times"),
+        "{err}"
+    );
+    assert!(!sweep.exists());
 }
 
 #[test]

@@ -13,7 +13,8 @@ pub struct EpisodeStart {
     pub job: usize,
     /// The env seed; an agent's own randomness is derived from it.
     pub seed: u64,
-    /// The return-to-go the episode starts from (ignored by the scripted agent).
+    /// The return-to-go the episode starts from; NaN where the agent conditions on none (the
+    /// scripted agent, a policy trained without returns).
     pub target_return: f32,
 }
 
@@ -129,8 +130,14 @@ impl<'p> PolicyAgent<'p> {
 
 impl Agent for PolicyAgent<'_> {
     fn begin(&mut self, slot: usize, start: EpisodeStart, _obs: &Obs, _info: &Info) -> Result<()> {
+        // A policy that does not read returns still carries an RTG input (zeroed in its graph).
+        let target = if self.policy.meta().use_rtg {
+            start.target_return
+        } else {
+            0.0
+        };
         self.episodes[slot] = Some(self.policy.episode(EpisodeOptions {
-            target: TargetReturn::Fixed(start.target_return),
+            target: TargetReturn::Fixed(target),
             selection: self.selection,
             seed: sampling_seed(start.seed),
         })?);
@@ -174,6 +181,9 @@ impl Agent for PolicyAgent<'_> {
     }
 
     fn rtg(&self, slot: usize) -> Option<f32> {
+        if !self.policy.meta().use_rtg {
+            return None;
+        }
         self.episodes[slot].as_ref().map(Episode::rtg)
     }
 }
@@ -262,6 +272,7 @@ mod tests {
             context: 3,
             head: HeadKind::Gmm,
             modes: 5,
+            use_rtg: true,
             target_returns: vec![0.0; 101],
             reward: serde_json::Value::Null,
             env_args: serde_json::Value::Null,

@@ -165,10 +165,23 @@ pub fn run(
             let reward: RewardSpec = serde_json::from_value(meta.reward.clone())
                 .with_context(|| format!("{}: metadata `dtpipe.reward`", path.display()))?;
             ensure!(!targets.is_empty(), "no target return to evaluate");
-            let targets = targets
-                .iter()
-                .map(|t| Ok((t.to_string(), t.resolve(meta)?)))
-                .collect::<Result<Vec<_>>>()?;
+            let targets = if meta.use_rtg {
+                targets
+                    .iter()
+                    .map(|t| Ok((t.to_string(), t.resolve(meta)?)))
+                    .collect::<Result<Vec<_>>>()?
+            } else {
+                // Behaviour cloning: the graph zeroes its RTG inputs, so every target gives the
+                // same episodes. One pass, reported with target `none`.
+                ensure!(
+                    targets.len() == 1,
+                    "{} was trained without returns (use_rtg = false): a sweep of target returns \
+                     would run the same episodes {} times",
+                    path.display(),
+                    targets.len()
+                );
+                vec![("none".to_owned(), f32::NAN)]
+            };
             let fleet = Fleet::start(FleetConfig {
                 workers: opts.workers,
                 worker: worker_config(opts),

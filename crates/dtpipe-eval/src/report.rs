@@ -33,7 +33,8 @@ pub struct AgentInfo {
 /// The episodes run at one target return.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TargetResult {
-    /// The target as asked for (`p95`, `350`), `none` for the scripted agent.
+    /// The target as asked for (`p95`, `350`); `none` for the scripted agent and for a policy
+    /// trained without returns.
     pub target: String,
     /// The return-to-go the episodes started from.
     pub target_rtg: Option<f32>,
@@ -144,7 +145,6 @@ pub struct ReportContext {
 
 impl Report {
     pub fn new(ctx: ReportContext, plan: &EvalPlan, outcome: &Outcome) -> Self {
-        let conditioned = ctx.agent.kind == "policy";
         let results = plan
             .targets
             .iter()
@@ -158,7 +158,8 @@ impl Report {
                     .collect();
                 TargetResult::new(
                     label.clone(),
-                    conditioned.then_some(*value),
+                    // NaN: the agent conditions on no return (scripted, behaviour cloning).
+                    value.is_finite().then_some(*value),
                     plan.episodes,
                     rows,
                 )

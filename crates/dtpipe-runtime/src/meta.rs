@@ -67,6 +67,9 @@ pub struct PolicyMeta {
     pub context: usize,
     pub head: HeadKind,
     pub modes: usize,
+    /// Whether the network reads the return-to-go (false for behaviour cloning, whose RTG
+    /// inputs are zeroed inside the graph: any target gives the same actions).
+    pub use_rtg: bool,
     /// p0, p1, …, p100 of the training episodes' returns.
     pub target_returns: Vec<f32>,
     pub reward: serde_json::Value,
@@ -140,6 +143,7 @@ impl PolicyMeta {
             context: parse(&props, "context")?,
             head: HeadKind::parse(get(&props, "head")?)?,
             modes: parse(&props, "modes")?,
+            use_rtg: parse(&props, "use_rtg")?,
             target_returns: json(&props, "target_returns")?,
             reward: json(&props, "reward")?,
             env_args: json(&props, "env_args")?,
