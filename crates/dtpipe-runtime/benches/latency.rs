@@ -270,7 +270,8 @@ fn profile(bytes: &[u8], k: usize, batch: usize, args: &Args) -> Vec<(String, f6
                 let out = tract_onnx::tract_core::plan::eval(ctx, op_state, node, input);
                 if timed {
                     let key = if by_node {
-                        format!("{} {}", node.op().name(), node.name)
+                        let info = node.op().info().unwrap_or_default().join("; ");
+                        format!("{} {} {info}", node.op().name(), node.name)
                     } else {
                         node.op().name().to_string()
                     };
