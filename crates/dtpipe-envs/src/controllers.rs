@@ -1,14 +1,14 @@
-//! Scripted staged-waypoint controllers for Lift and PickPlaceCan, parameterised by skill: a
-//! port of `python/dtpipe_sim/controllers.py` (stages, thresholds, skill presets; see
-//! `python/CONTROLLERS.md` for measured success rates).
+//! Scripted staged-waypoint controllers for Lift and PickPlaceCan, parameterised by skill: the
+//! stand-ins for human operators (ph, mh) and machine policies (mg) when dtpipe makes its own
+//! robomimic-style datasets. `CONTROLLERS.md` beside this crate has their stages, the skill
+//! presets and their success rates measured in robosuite.
 //!
 //! They read only observations (`robot0_eef_pos`, `robot0_eef_quat`, the object position
 //! inside `object`, located through the worker's `info.object_layout`) and, for Can, the
 //! target bin from `info`. Actions are OSC_POSE deltas in [-1, 1]: 3 position (1.0 = 5 cm),
-//! 3 axis-angle rotation (1.0 = 0.5 rad), 1 gripper (-1 open, +1 close). Randomness comes from
-//! the generator given to `reset`, so an episode is reproducible from its seed. The generator
-//! differs from the Python side's (ChaCha8 here, numpy's PCG64 there), so the same seed gives
-//! the same env start but not the same noise draws.
+//! 3 axis-angle rotation (1.0 = 0.5 rad), 1 gripper (-1 open, +1 close). Randomness comes from a
+//! ChaCha8 generator seeded by [`make_controller`] (collection derives that seed from the
+//! episode's env seed), so an episode is reproducible from its seed.
 
 use std::ops::Range;
 
@@ -126,14 +126,14 @@ pub fn preset(task: Task, name: &str) -> Result<Skill> {
         },
         _ => {
             let (gain, noise_std, target_error) = match (task, name) {
-                (Task::Lift, "mg-1") => (0.6, 0.5, 0.018),
-                (Task::Lift, "mg-2") => (0.55, 0.6, 0.021),
-                (Task::Lift, "mg-3") => (0.5, 0.7, 0.025),
-                (Task::Lift, "mg-4") => (0.4, 1.0, 0.035),
-                (Task::Can, "mg-1") => (1.0, 0.25, 0.01),
+                (Task::Lift, "mg-1") => (0.7, 0.45, 0.012),
+                (Task::Lift, "mg-2") => (0.7, 0.55, 0.014),
+                (Task::Lift, "mg-3") => (0.6, 0.65, 0.016),
+                (Task::Lift, "mg-4") => (0.6, 0.8, 0.02),
+                (Task::Can, "mg-1") => (1.0, 0.2, 0.008),
                 (Task::Can, "mg-2") => (1.0, 0.35, 0.012),
-                (Task::Can, "mg-3") => (0.9, 0.45, 0.018),
-                (Task::Can, "mg-4") => (0.9, 0.55, 0.022),
+                (Task::Can, "mg-3") => (1.0, 0.4, 0.012),
+                (Task::Can, "mg-4") => (1.0, 0.45, 0.015),
                 _ => bail!("no skill preset '{name}' for task '{}'", task.name()),
             };
             Skill {
@@ -627,13 +627,104 @@ mod tests {
     }
 
     #[test]
-    fn presets_match_the_python_side() {
+    fn presets_are_graded_and_unknown_names_are_refused() {
         let ph = preset(Task::Lift, "ph").unwrap();
         assert_eq!((ph.gain, ph.noise_std), (1.0, 0.02));
         let w = operator_skill(Task::Can, "worse", 1).unwrap();
         assert!((w.gain - 0.45 * 1.05).abs() < 1e-12 && w.hesitation_steps == 10);
-        assert_eq!(preset(Task::Can, "mg-4").unwrap().noise_std, 0.55);
+        assert_ne!(
+            operator_skill(Task::Lift, "okay", 0).unwrap(),
+            operator_skill(Task::Lift, "okay", 1).unwrap()
+        );
+        for task in [Task::Lift, Task::Can] {
+            // Each mg level is noisier than the one before it.
+            let noise: Vec<f64> = MG_LEVELS
+                .iter()
+                .map(|l| preset(task, l).unwrap().noise_std)
+                .collect();
+            assert!(noise.windows(2).all(|w| w[0] < w[1]), "{noise:?}");
+        }
         assert!(preset(Task::Lift, "mg-5").is_err());
+        assert!(preset(Task::Can, "expert").is_err());
+    }
+
+    /// Offline Lift observations: eef at `eef` pointing down, the cube at `cube`.
+    fn lift_obs(eef: V3, cube: V3) -> Obs {
+        let mut object = cube.to_vec();
+        object.extend([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]);
+        Obs::from([
+            ("robot0_eef_pos".to_owned(), eef.to_vec()),
+            // 180 degrees about x: the gripper points down.
+            ("robot0_eef_quat".to_owned(), vec![1.0, 0.0, 0.0, 0.0]),
+            ("object".to_owned(), object),
+        ])
+    }
+
+    fn lift_info() -> Info {
+        serde_json::from_value(serde_json::json!({
+            "env_name": "Lift", "task": "lift", "timestep": 0, "control_freq": 20.0,
+            "gripper_speed": 0.2, "gripper_action": [0.0], "nq": 16, "nv": 15,
+            "free_joint_qvel": [[9, 15]],
+            "object_layout": [
+                {"name": "cube_pos", "offset": 0, "dim": 3},
+                {"name": "cube_quat", "offset": 3, "dim": 4},
+                {"name": "gripper_to_cube_pos", "offset": 7, "dim": 3}
+            ]
+        }))
+        .unwrap()
+    }
+
+    #[test]
+    fn noisy_actions_stay_in_range() {
+        let skill = Skill {
+            noise_std: 3.0,
+            hesitation_prob: 0.5,
+            ..Skill::default()
+        };
+        let obs = lift_obs([0.3, 0.3, 1.2], [0.0, 0.0, 0.82]);
+        let mut c = make_controller(Task::Lift, skill, &obs, &lift_info(), 0).unwrap();
+        let actions: Vec<[f64; 7]> = (0..200).map(|_| c.act(&obs).unwrap()).collect();
+        let all = actions.iter().flatten();
+        assert!(all.clone().all(|a| (-1.0..=1.0).contains(a)));
+        // The noise is really there: many components end up at the clip bounds.
+        assert!(all.filter(|a| a.abs() == 1.0).count() > 200 * 7 / 3);
+    }
+
+    #[test]
+    fn lift_stages_advance_on_their_thresholds() {
+        let cube = [0.0, 0.0, 0.82];
+        let start = lift_obs([0.0, 0.0, 0.815], cube);
+        let mut c = make_controller(Task::Lift, Skill::default(), &start, &lift_info(), 0).unwrap();
+        assert_eq!(c.stage(), "approach");
+        // 8 cm above the cube: on to descend, still open.
+        let above = lift_obs([0.0, 0.0, 0.90], cube);
+        assert_eq!(c.act(&above).unwrap()[6], GRIP_OPEN);
+        assert_eq!(c.stage(), "descend");
+        // At the grasp depth: close for `close_steps` steps, then lift.
+        let at_cube = lift_obs([0.0, 0.0, 0.815], cube);
+        c.act(&at_cube).unwrap();
+        assert_eq!(c.stage(), "close");
+        for _ in 0..Skill::default().close_steps {
+            assert_eq!(c.act(&at_cube).unwrap()[6], GRIP_CLOSE);
+        }
+        assert_eq!(c.stage(), "lift");
+        // Lifting moves up; 6 cm up with the cube left on the table is a drop: open, start over.
+        assert!(c.act(&at_cube).unwrap()[2] > 0.0);
+        let dropped = lift_obs([0.0, 0.0, 0.875], cube);
+        assert_eq!(c.act(&dropped).unwrap()[6], GRIP_OPEN);
+        assert_eq!(c.stage(), "approach");
+    }
+
+    #[test]
+    fn an_episode_is_a_function_of_its_seed() {
+        let skill = preset(Task::Lift, "mh-worse").unwrap();
+        let obs = lift_obs([0.1, -0.1, 1.0], [0.0, 0.0, 0.82]);
+        let run = |seed| {
+            let mut c = make_controller(Task::Lift, skill, &obs, &lift_info(), seed).unwrap();
+            (0..60).map(|_| c.act(&obs).unwrap()).collect::<Vec<_>>()
+        };
+        assert_eq!(run(7), run(7));
+        assert_ne!(run(7), run(8));
     }
 
     #[test]

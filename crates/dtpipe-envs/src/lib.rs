@@ -8,7 +8,8 @@
 //! - spawns workers and talks to them with a typed client and per-request timeouts ([`Worker`]),
 //! - runs episodes on N workers concurrently, restarting a worker that crashes, hangs or writes
 //!   garbage and re-running its episode ([`WorkerPool`]),
-//! - ports the scripted stage-machine controllers of `dtpipe_sim.controllers` ([`controllers`]),
+//! - holds the scripted stage-machine controllers that stand in for operators and machine
+//!   policies ([`controllers`]; measured success rates in `CONTROLLERS.md` beside this crate),
 //! - plans and runs the episodes of a robomimic-style collection (ph / mh / mg tiers, seeds,
 //!   masks) and the one-step replay check ([`collect`], [`replay`]).
 //!
