@@ -3,7 +3,7 @@
 # A small collected Lift-All (PH 40 + MH 60 + MG 300 demos, a fifth of robomimic's sizes) →
 # preprocess (K = 1, 3) → naive BC (K = 1, Gaussian head) and DT-3 (GMM head), both the `small`
 # preset, 3000 CPU steps, batch 256, warmup 500, lr/decay/clip at the trainer's defaults, seed 0
-# → export-onnx (best validation checkpoint) → 50 evaluation episodes each (horizon 200, eval
+# → export-onnx (best validation checkpoint) → 200 evaluation episodes each (horizon 200, eval
 # seed 0, DT conditioned on p95, actions sampled), 2 env workers.
 # Prints both eval tables. Usage: scripts/pilot_lift.sh [WORK_DIR]   (STEPS=N, EPISODES=N)
 set -euo pipefail
@@ -11,7 +11,7 @@ repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$repo"
 work=${1:-out/pilot-lift}
 steps=${STEPS:-3000}
-episodes=${EPISODES:-50}
+episodes=${EPISODES:-200}
 mkdir -p "$work"
 export DTPIPE_LOG=warn
 say() { printf '\n== %s\n' "$*" >&2; }
