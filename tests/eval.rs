@@ -63,31 +63,36 @@ fn policy() -> &'static (tempfile::TempDir, PathBuf) {
             "--context",
             "1,3",
         ]);
-        dtpipe_ok(&[
-            "train",
-            "--data",
-            s(&d("data")),
-            "--out",
-            s(&d("run")),
-            "--preset",
-            "tiny",
-            "--context",
-            "3",
-            "--steps",
-            "4",
-            "--batch",
-            "16",
-            "--warmup-steps",
-            "2",
-            "--eval-every",
-            "4",
-            "--threads",
-            "1",
-        ]);
-        let onnx = d("policy.onnx");
-        dtpipe_ok(&["export-onnx", "--run", s(&d("run")), "--output", s(&onnx)]);
+        let onnx = train_tiny_and_export(tmp.path(), "policy", &["--context", "3"], 4);
         (tmp, onnx)
     })
+}
+
+/// Trains a `tiny` policy on `dir/data` for `steps` steps (plus `method`'s flags) into
+/// `dir/run-NAME` and exports it to `dir/NAME.onnx`.
+fn train_tiny_and_export(dir: &Path, name: &str, method: &[&str], steps: usize) -> PathBuf {
+    let (data, run) = (dir.join("data"), dir.join(format!("run-{name}")));
+    let (steps, warmup) = (steps.to_string(), (steps / 2).to_string());
+    let mut args = vec!["train", "--data", s(&data), "--out", s(&run)];
+    args.extend_from_slice(method);
+    args.extend([
+        "--preset",
+        "tiny",
+        "--steps",
+        &steps,
+        "--batch",
+        "16",
+        "--warmup-steps",
+        &warmup,
+        "--eval-every",
+        &steps,
+        "--threads",
+        "1",
+    ]);
+    dtpipe_ok(&args);
+    let onnx = dir.join(format!("{name}.onnx"));
+    dtpipe_ok(&["export-onnx", "--run", s(&run), "--output", s(&onnx)]);
+    onnx
 }
 
 fn read(path: &Path) -> Value {
@@ -245,35 +250,7 @@ fn a_policy_trained_without_returns_is_reported_without_a_target() {
     let (dir, _) = policy();
     let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
     let d = |name: &str| dir.path().join(name);
-    dtpipe_ok(&[
-        "train",
-        "--data",
-        s(&d("data")),
-        "--out",
-        s(&d("run-bc")),
-        "--method",
-        "bc",
-        "--preset",
-        "tiny",
-        "--steps",
-        "2",
-        "--batch",
-        "16",
-        "--warmup-steps",
-        "1",
-        "--eval-every",
-        "2",
-        "--threads",
-        "1",
-    ]);
-    let onnx = d("bc.onnx");
-    dtpipe_ok(&[
-        "export-onnx",
-        "--run",
-        s(&d("run-bc")),
-        "--output",
-        s(&onnx),
-    ]);
+    let onnx = train_tiny_and_export(dir.path(), "bc", &["--method", "bc"], 2);
     let report_path = d("bc.json");
     let out = dtpipe_ok(&[
         "eval",
