@@ -9,6 +9,7 @@ use std::sync::Mutex;
 
 use common::{dtpipe, dtpipe_err, dtpipe_ok, s};
 use dtpipe_robomimic::RobomimicFile;
+use dtpipe_train::data::{DataPlan, EpisodeFilter, Loader};
 
 /// Each collect starts simulator processes (~750 MB, seconds each): one test at a time.
 static SIM: Mutex<()> = Mutex::new(());
@@ -43,6 +44,23 @@ fn tamper(path: &Path, demo: &str, step: usize) {
         actions[[step, d]] = if actions[[step, d]] > 0.0 { -1.0 } else { 1.0 };
     }
     ds.write(&actions).unwrap();
+}
+
+/// The share of K = 1 training rows the loader serves whose previous action is non-zero.
+fn prev_action_nonzero_share(ds: &Path) -> f64 {
+    let m = dtpipe_dataset::Manifest::load(ds).unwrap();
+    let plan = DataPlan::new(ds, &m, 1, EpisodeFilter::All).unwrap();
+    let loader = Loader::start(std::sync::Arc::new(plan), 16, 64, 2, 0, 0).unwrap();
+    let (s, a, d) = (m.obs_dim, m.action_dim, m.token_dim);
+    let (mut nonzero, mut rows) = (0, 0);
+    for _ in 0..8 {
+        let batch = loader.next_batch().unwrap();
+        for token in batch.tokens.chunks(d) {
+            nonzero += usize::from(token[s..s + a].iter().any(|&x| x != 0.0));
+            rows += 1;
+        }
+    }
+    nonzero as f64 / rows as f64
 }
 
 #[test]
@@ -133,6 +151,22 @@ fn ph_lift_collects_reads_preprocesses_and_replays() {
         "1,3",
     ]);
     assert!(stdout.contains("3 episodes (3 successful)"), "{stdout}");
+    // K = 1 batches (what bc-action and rcbc train on) carry the previous action under the
+    // default `episode` rule, and never under `window`.
+    assert!(prev_action_nonzero_share(&ds) > 0.9);
+    let ds_window = dir.path().join("ds-window");
+    dtpipe_ok(&[
+        "preprocess",
+        "--input",
+        s(&out),
+        "--output",
+        s(&ds_window),
+        "--context",
+        "1",
+        "--prev-action",
+        "window",
+    ]);
+    assert_eq!(prev_action_nonzero_share(&ds_window), 0.0);
 
     // Same seed, same demos.
     let again = dir.path().join("again.hdf5");

@@ -84,7 +84,7 @@ fn an_exported_run_loads_in_the_runtime_and_acts() {
     let meta = policy.meta();
     assert_eq!(meta.head, HeadKind::Gmm);
     assert_eq!((meta.context, meta.obs_dim, meta.action_dim), (3, 19, 7));
-    assert_eq!(meta.method, "dt");
+    assert_eq!(meta.method.name(), "dt");
     assert_eq!(meta.target_returns.len(), 101);
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
@@ -92,6 +92,9 @@ fn an_exported_run_loads_in_the_runtime_and_acts() {
         meta.target_returns[95],
         config["target_returns"][95].as_f64().unwrap() as f32
     );
+    // The token rule travels from the manifest through the run config into the policy.
+    assert_eq!(config["data"]["prev_action"], "episode");
+    assert_eq!(meta.prev_action.name(), "episode");
 
     let opts = |seed| EpisodeOptions {
         target: TargetReturn::Percentile(90),

@@ -1,4 +1,3 @@
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
@@ -8,7 +7,8 @@ use clap::ValueEnum;
 use dtpipe_envs::collect::{self, Episode, ObsSeries, Tier};
 use dtpipe_envs::controllers::Task;
 use dtpipe_envs::replay::{
-    self, OBJECT_VELOCITY_TOLERANCE, OBS_TOLERANCE, ReplayDemo, STATE_TOLERANCE, StepError,
+    self, OBJECT_VELOCITY_TOLERANCE, OBS_TOLERANCE, ReplayDemo, ReplaySummary, STATE_TOLERANCE,
+    StepError, percentiles,
 };
 use dtpipe_envs::{EnvSetup, PoolConfig, WorkerConfig, WorkerPool};
 
@@ -284,74 +284,36 @@ fn replay_file(path: &Path, worker: WorkerConfig, workers: usize) -> Result<()> 
     .with_context(|| format!("replaying {}", path.display()))?;
     bar.finish_and_clear();
     pool.close();
-    report_replay(path, &demos, &all)
+    report_replay(path, &demos, all)
 }
 
-fn percentiles(mut values: Vec<f64>) -> String {
-    if values.is_empty() {
-        return "-".into();
-    }
-    values.sort_by(f64::total_cmp);
-    let at = |p: f64| values[((values.len() - 1) as f64 * p).round() as usize];
-    format!(
-        "p50 {:.2e}  p90 {:.2e}  p99 {:.2e}  max {:.2e}",
-        at(0.5),
-        at(0.9),
-        at(0.99),
-        at(1.0)
-    )
-}
-
-fn report_replay(path: &Path, demos: &[String], all: &[(usize, StepError)]) -> Result<()> {
-    let state: Vec<f64> = all.iter().filter_map(|(_, e)| e.state).collect();
-    let objects: Vec<f64> = all.iter().filter_map(|(_, e)| e.object_velocity).collect();
-    let obs: Vec<f64> = all.iter().map(|(_, e)| e.obs).collect();
+fn report_replay(path: &Path, demos: &[String], all: Vec<(usize, StepError)>) -> Result<()> {
+    let summary = ReplaySummary { steps: all };
+    let n = summary.steps.len();
     println!(
-        "replayed {}: {} demos, {} steps, one step at a time",
+        "replayed {}: {} demos, {n} steps, one step at a time",
         path.display(),
         demos.len(),
-        all.len()
     );
     println!(
         "  next state (qpos, robot qvel) max abs error: {}  (tolerance {STATE_TOLERANCE:e})",
-        percentiles(state)
+        percentiles(summary.state_errors())
     );
     println!(
         "  next free-object velocity max abs error:     {}  (tolerance {OBJECT_VELOCITY_TOLERANCE:e})",
-        percentiles(objects)
+        percentiles(summary.object_velocity_errors())
     );
     println!(
         "  next obs max abs error:                      {}  (tolerance {OBS_TOLERANCE:e})",
-        percentiles(obs)
+        percentiles(summary.obs_errors())
     );
     // dtpipe's own files step in the sim their model_file compiles to, so they replay exactly;
     // files recorded in a sim built another way (robomimic's) only within tolerance.
-    let exact = all
-        .iter()
-        .filter(|(_, e)| {
-            e.state.is_none_or(|s| s == 0.0)
-                && e.object_velocity.is_none_or(|v| v == 0.0)
-                && e.obs == 0.0
-        })
-        .count();
     println!(
-        "  {exact} of {} steps replay exactly (every state and obs value equal)",
-        all.len()
+        "  {} of {n} steps replay exactly (every state and obs value equal)",
+        summary.exact_steps()
     );
-    let mut worst_key: BTreeMap<&str, f64> = BTreeMap::new();
-    for (_, e) in all {
-        let w = worst_key.entry(&e.obs_key).or_insert(0.0);
-        *w = w.max(e.obs);
-    }
-    let bad: Vec<&(usize, StepError)> = all
-        .iter()
-        .filter(|(_, e)| {
-            e.state.is_some_and(|s| s > STATE_TOLERANCE)
-                || e.object_velocity
-                    .is_some_and(|v| v > OBJECT_VELOCITY_TOLERANCE)
-                || e.obs > OBS_TOLERANCE
-        })
-        .collect();
+    let bad = summary.over_tolerance();
     if bad.is_empty() {
         println!("  every step within tolerance");
         return Ok(());
@@ -368,9 +330,8 @@ fn report_replay(path: &Path, demos: &[String], all: &[(usize, StepError)]) -> R
         );
     }
     bail!(
-        "{}: {} of {} steps do not replay within tolerance",
+        "{}: {} of {n} steps do not replay within tolerance",
         path.display(),
         bad.len(),
-        all.len()
     )
 }

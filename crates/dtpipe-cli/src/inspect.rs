@@ -15,7 +15,7 @@ pub struct Args {
 pub fn run(args: Args) -> Result<()> {
     if args.path.is_dir() && args.path.join(MANIFEST_FILE).exists() {
         inspect_dataset(&args.path)
-    } else if args.path.is_dir() && args.path.join(dtpipe_train::run::CONFIG_FILE).exists() {
+    } else if args.path.is_dir() && args.path.join(dtpipe_core::run::CONFIG_FILE).exists() {
         inspect_run(&args.path)
     } else {
         inspect_hdf5(&args.path)
@@ -169,9 +169,10 @@ fn inspect_dataset(dir: &std::path::Path) -> Result<()> {
         m.token_dim
     );
     println!("  reward     {:?}", m.reward);
+    println!("  tokens     previous action rule `{}`", m.prev_action);
     println!(
         "  split      {} train / {} valid episodes ({})",
-        m.split.train_episodes, m.split.valid_episodes, m.split.rule
+        m.split.train_episodes, m.split.valid_episodes, m.split.description
     );
     println!(
         "  {:<8} {:>8} {:>9} {:>10}  returns (training split)",

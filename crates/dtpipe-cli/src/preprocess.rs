@@ -1,11 +1,11 @@
-use std::collections::{BTreeMap, HashSet};
+use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::ValueEnum;
-use dtpipe_core::{BonusMode, Episode, RewardKind, RewardSpec, SuccessSignal};
-use dtpipe_dataset::{BuildConfig, InputSource, OutputDir, build_dataset};
-use dtpipe_robomimic::{DataError, RobomimicFile};
+use dtpipe_core::{BonusMode, Episode, PrevActionRule, RewardKind, RewardSpec, SuccessSignal};
+use dtpipe_dataset::{BuildConfig, DEFAULT_VALID_FRACTION, InputSource, OutputDir, build_dataset};
+use dtpipe_robomimic::{DataError, InputShape, RobomimicFile, read_episodes};
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// robomimic's low-dim keys that the seed's policies observe (Lift: 3+4+2+10 = 19 dims).
@@ -45,6 +45,15 @@ pub struct Args {
     /// code); add: the bonus is added to the env reward (the paper's equation).
     #[arg(long, value_enum, default_value = "replace")]
     bonus_mode: BonusModeArg,
+    /// When a token's previous action is zero: episode (only at an episode's first step, the
+    /// paper's token s_t ‖ a_{t-1} ‖ R̂_t) or window (at every window's first token, the seed
+    /// authors' code). Recorded in the manifest; training and the runtime follow it.
+    #[arg(long, value_enum, default_value = "episode")]
+    prev_action: PrevActionArg,
+    /// Share of each source's episodes held out for validation when no demo is in a `valid`
+    /// mask (drawn with --seed; the manifest lists the held-out episodes).
+    #[arg(long, default_value_t = DEFAULT_VALID_FRACTION)]
+    valid_fraction: f64,
     /// Rows per Parquet file.
     #[arg(long, default_value_t = 32768)]
     shard_rows: usize,
@@ -54,6 +63,12 @@ pub struct Args {
     /// Replace an existing output directory (only once the new one is complete).
     #[arg(long)]
     overwrite: bool,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum PrevActionArg {
+    Episode,
+    Window,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -141,126 +156,12 @@ pub fn resolve_tags(inputs: &[String]) -> Result<Vec<(String, PathBuf)>> {
     Ok(out)
 }
 
-/// Reads the selected demos of one file as episodes.
-fn read_episodes(
-    file: &RobomimicFile,
-    tag: &str,
-    obs_keys: &[String],
-    filter_key: Option<&str>,
-) -> Result<Vec<Episode>, DataError> {
-    let demos: Vec<String> = match filter_key {
-        None => file.demo_names().to_vec(),
-        Some(key) => {
-            let Some(listed) = file.masks().get(key) else {
-                let have: Vec<&str> = file.masks().keys().map(String::as_str).collect();
-                return Err(DataError::file(
-                    file.path(),
-                    format!("no such filter key (the file has: {})", have.join(", ")),
-                )
-                .key(format!("mask/{key}")));
-            };
-            let listed: HashSet<&str> = listed.iter().map(String::as_str).collect();
-            file.demo_names()
-                .iter()
-                .filter(|d| listed.contains(d.as_str()))
-                .cloned()
-                .collect()
-        }
-    };
-    if demos.is_empty() {
-        return Err(DataError::file(file.path(), "no demos to read").key("data"));
-    }
-    // demo → the masks that list it.
-    let mut keys_of: BTreeMap<&str, Vec<String>> = BTreeMap::new();
-    for (mask, names) in file.masks() {
-        for name in names {
-            keys_of.entry(name.as_str()).or_default().push(mask.clone());
-        }
-    }
-    demos
-        .iter()
-        .map(|name| {
-            let d = file.read_demo(name, obs_keys)?;
-            Ok(Episode {
-                source: tag.to_owned(),
-                name: d.name,
-                filter_keys: keys_of.get(name.as_str()).cloned().unwrap_or_default(),
-                obs_dim: d.obs_dim,
-                action_dim: d.action_dim,
-                obs: d.obs,
-                actions: d.actions,
-                env_rewards: d.rewards,
-                dones: d.dones,
-            })
-        })
-        .collect()
-}
-
-/// The obs key dims and action dim of one input, which every input must share.
-struct InputShape {
-    path: PathBuf,
-    obs: Vec<(String, usize)>,
-    action_dim: usize,
-}
-
-impl InputShape {
-    fn of(
-        file: &RobomimicFile,
-        episodes: &[Episode],
-        obs_keys: &[String],
-    ) -> Result<Self, DataError> {
-        let first = &episodes[0];
-        let dims: BTreeMap<String, usize> = file.obs_keys(&first.name)?.into_iter().collect();
-        for e in episodes {
-            if e.action_dim != first.action_dim {
-                let problem = format!(
-                    "{}-dim here but {}-dim in `{}`",
-                    e.action_dim, first.action_dim, first.name
-                );
-                return Err(DataError::file(file.path(), problem)
-                    .demo(&e.name)
-                    .key("actions"));
-            }
-            if e.obs_dim != first.obs_dim {
-                let problem = format!(
-                    "selected obs are {}-dim here but {}-dim in `{}`",
-                    e.obs_dim, first.obs_dim, first.name
-                );
-                return Err(DataError::file(file.path(), problem)
-                    .demo(&e.name)
-                    .key("obs"));
-            }
-        }
-        Ok(Self {
-            path: file.path().to_path_buf(),
-            obs: obs_keys.iter().map(|k| (k.clone(), dims[k])).collect(),
-            action_dim: first.action_dim,
-        })
-    }
-
-    fn check_same(&self, other: &InputShape) -> Result<(), DataError> {
-        let differ = |key: String, here: usize, there: usize| {
-            let problem = format!(
-                "is {here}-dim here but {there}-dim in {}",
-                self.path.display()
-            );
-            Err(DataError::file(&other.path, problem).key(key))
-        };
-        for ((key, dim), (_, first_dim)) in other.obs.iter().zip(&self.obs) {
-            if dim != first_dim {
-                return differ(format!("obs/{key}"), *dim, *first_dim);
-            }
-        }
-        if other.action_dim != self.action_dim {
-            return differ("actions".into(), other.action_dim, self.action_dim);
-        }
-        Ok(())
-    }
-}
-
 pub fn run(args: Args) -> Result<()> {
     if args.context.is_empty() || args.context.contains(&0) {
         bail!("--context needs positive context lengths, e.g. 1,3,10,20");
+    }
+    if !(0.0..1.0).contains(&args.valid_fraction) {
+        bail!("--valid-fraction {} is not in [0, 1)", args.valid_fraction);
     }
     if args.output.exists() && !args.overwrite {
         bail!(
@@ -347,6 +248,11 @@ pub fn run(args: Args) -> Result<()> {
         reward: args.reward_spec(),
         shard_rows: args.shard_rows,
         seed: args.seed,
+        prev_action: match args.prev_action {
+            PrevActionArg::Episode => PrevActionRule::Episode,
+            PrevActionArg::Window => PrevActionRule::Window,
+        },
+        valid_fraction: args.valid_fraction,
     };
     let manifest = build_dataset(out.path(), sources, &episodes, &config, &|rows| {
         bar.inc(rows)

@@ -1,18 +1,39 @@
-//! The shared vocabulary of dtpipe: episodes, reward shaping, returns-to-go and statistics.
+//! The shared vocabulary and contracts of dtpipe: what two stages must agree on, defined once.
 //!
-//! Every stage (reading demonstrations, building datasets, training, evaluation) agrees on these
-//! definitions, so the reward an evaluation decrements is exactly the one the dataset was built
-//! with. This crate has no I/O and no heavy dependencies; it is not where files are read or
-//! written (see `dtpipe-robomimic` and `dtpipe-dataset`).
+//! Episodes, reward shaping and returns-to-go, statistics, the token (`s_t ‖ a_{t−1} ‖ R̂_t` and
+//! its previous-action rule), the run config and checkpoint naming, and the policy's metadata.
+//! The dataset builder and the runtime assemble tokens with the same function; the trainer
+//! writes the run config and the export and runtime read the same types; the reward an
+//! evaluation decrements is exactly the one the dataset was built with. `schemas/` documents
+//! the same types.
+//!
+//! This crate has no heavy dependencies (serde, serde_json, thiserror) and reads or writes only
+//! the small JSON files that describe artifacts; it is not where HDF5, Parquet, checkpoints or
+//! graphs are handled (see `dtpipe-robomimic`, `dtpipe-dataset`, `dtpipe-train`,
+//! `dtpipe-export`, `dtpipe-runtime`).
 
+pub mod atomic;
+pub mod config;
 pub mod episode;
+pub mod error;
+pub mod policy;
 pub mod reward;
+pub mod run;
 pub mod stats;
 pub mod tier;
+pub mod token;
 
+pub use atomic::{partial_path, replace_atomically, write_atomic};
+pub use config::{
+    HeadKind, Method, ModelConfig, Normalization, Preset, Schedule, TrainConfig, input_mask,
+};
 pub use episode::Episode;
+pub use error::ContractError;
+pub use policy::{INPUTS, POLICY_FORMAT, POLICY_FORMAT_VERSION, PolicyMeta, PolicySchedule};
 pub use reward::{
     BonusMode, RewardKind, RewardSpec, RewardTracker, ShapedEpisode, SuccessSignal, return_to_go,
 };
+pub use run::{DataInfo, ObsKey, RunConfig, checkpoint_path};
 pub use stats::{FeatureStats, percentile, percentiles_0_to_100};
 pub use tier::Tier;
+pub use token::{PrevActionRule, write_concatenated_token, write_token};

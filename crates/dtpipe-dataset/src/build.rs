@@ -6,21 +6,25 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result, bail, ensure};
 use arrow::array::RecordBatch;
-use dtpipe_core::{Episode, FeatureStats, RewardSpec, ShapedEpisode, percentiles_0_to_100};
+use dtpipe_core::{
+    Episode, FeatureStats, PrevActionRule, RewardSpec, ShapedEpisode, percentiles_0_to_100,
+};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::manifest::{
-    Counts, FORMAT, FORMAT_VERSION, InputInfo, MANIFEST_FILE, Manifest, ObsKey, ReturnDistribution,
-    Returns, Shard, Split, Stats, StepsTable, WindowsTable,
+    Counts, EpisodeRef, FORMAT, FORMAT_VERSION, InputInfo, MANIFEST_FILE, Manifest, ObsKey,
+    ReturnDistribution, Returns, Shard, Split, SplitRule, Stats, StepsTable, WindowsTable,
 };
 use crate::tables::{self, ROW_GROUP_ROWS};
 use crate::windows::ContextWindow;
 
 /// The mask that marks held-out episodes.
 pub const VALID_MASK: &str = "valid";
+/// The share of each source's episodes held out when no demo carries the `valid` mask.
+pub const DEFAULT_VALID_FRACTION: f64 = 0.1;
 
 /// One input file, as the manifest records it.
 pub type InputSource = InputInfo;
@@ -35,8 +39,12 @@ pub struct BuildConfig {
     pub reward: RewardSpec,
     /// Rows per Parquet file (steps: whole episodes up to about this many rows).
     pub shard_rows: usize,
-    /// Seeds the shuffle of window rows across shards.
+    /// Seeds the shuffle of window rows across shards (and a fraction split's draw).
     pub seed: u64,
+    /// When a token's previous action is zero.
+    pub prev_action: PrevActionRule,
+    /// Held out of each source when no demo carries the `valid` mask.
+    pub valid_fraction: f64,
 }
 
 /// An episode with its shaped rewards.
@@ -72,6 +80,11 @@ pub fn build_dataset(
     ensure!(!episodes.is_empty(), "no episodes to build a dataset from");
     ensure!(config.shard_rows > 0, "shard rows must be positive");
     ensure!(!config.contexts.is_empty(), "no context lengths given");
+    ensure!(
+        (0.0..1.0).contains(&config.valid_fraction),
+        "valid fraction {} is not in [0, 1)",
+        config.valid_fraction
+    );
     let obs_dim: usize = config.obs_keys.iter().map(|(_, d)| d).sum();
     let action_dim = episodes[0].action_dim;
     for e in episodes {
@@ -85,14 +98,15 @@ pub fn build_dataset(
             );
         }
     }
-    let shaped: Vec<Shaped> = episodes
+    let mut shaped: Vec<Shaped> = episodes
         .par_iter()
         .map(|e| Shaped {
             episode: e,
             shaped: config.reward.shape(&e.env_rewards, &e.dones),
-            valid: e.has_filter_key(VALID_MASK),
+            valid: false,
         })
         .collect();
+    let split = decide_split(&mut shaped, config);
 
     let sources: Vec<&str> = inputs.iter().map(|i| i.tag.as_str()).collect();
     let jobs = plan_jobs(&shaped, &sources, config);
@@ -111,7 +125,8 @@ pub fn build_dataset(
         || {
             jobs.par_iter()
                 .map(|job| {
-                    let shard = run_job(dir, job, &shaped, obs_dim, action_dim)?;
+                    let shard =
+                        run_job(dir, job, &shaped, obs_dim, action_dim, config.prev_action)?;
                     progress(shard.rows);
                     Ok((job_key(job), shard))
                 })
@@ -158,7 +173,6 @@ pub fn build_dataset(
         })
         .collect();
     let (counts, counts_per_source) = counts(&shaped);
-    let valid_episodes = shaped.iter().filter(|s| s.valid).count();
     let manifest = Manifest {
         format: FORMAT.into(),
         format_version: FORMAT_VERSION,
@@ -168,13 +182,13 @@ pub fn build_dataset(
         obs_dim,
         action_dim,
         token_dim: obs_dim + action_dim + 1,
-        token_layout: vec!["obs".into(), "prev_action".into(), "rtg".into()],
+        token_layout: dtpipe_core::token::TOKEN_LAYOUT
+            .iter()
+            .map(|s| s.to_string())
+            .collect(),
+        prev_action: config.prev_action,
         reward: config.reward,
-        split: Split {
-            rule: format!("episodes in mask `{VALID_MASK}` are held out; all others are training"),
-            train_episodes: shaped.len() - valid_episodes,
-            valid_episodes,
-        },
+        split,
         counts,
         counts_per_source,
         stats,
@@ -192,6 +206,75 @@ pub fn build_dataset(
     std::fs::write(dir.join(MANIFEST_FILE), json + "\n").context("cannot write the manifest")?;
     Ok(manifest)
 }
+
+/// Marks the held-out episodes: those in the `valid` mask if any demo carries it, else a seeded
+/// `valid_fraction` of each source's episodes (at least one of a source with two or more when
+/// the fraction is positive).
+fn decide_split(shaped: &mut [Shaped], config: &BuildConfig) -> Split {
+    let masked = shaped.iter().any(|s| s.episode.has_filter_key(VALID_MASK));
+    let (rule, description, valid_fraction) = if masked {
+        for s in shaped.iter_mut() {
+            s.valid = s.episode.has_filter_key(VALID_MASK);
+        }
+        (
+            SplitRule::Mask,
+            format!("episodes in the `{VALID_MASK}` mask are held out; all others train"),
+            None,
+        )
+    } else {
+        let f = config.valid_fraction;
+        let mut by_source: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
+        for (i, s) in shaped.iter().enumerate() {
+            by_source.entry(&s.episode.source).or_default().push(i);
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ SPLIT_SEED_SALT);
+        let mut chosen = Vec::new();
+        for (_, mut members) in by_source {
+            // Input order, then a seeded draw: the split is a function of (inputs, seed).
+            members.sort_by(|&a, &b| shaped[a].episode.name.cmp(&shaped[b].episode.name));
+            members.shuffle(&mut rng);
+            let n = members.len();
+            let take = if f > 0.0 && n >= 2 {
+                ((n as f64 * f).round() as usize).clamp(1, n - 1)
+            } else {
+                0
+            };
+            chosen.extend_from_slice(&members[..take]);
+        }
+        for i in chosen {
+            shaped[i].valid = true;
+        }
+        (
+            SplitRule::Fraction,
+            format!(
+                "no demo is in a `{VALID_MASK}` mask: {:.0}% of each source's episodes, drawn \
+                 with the dataset seed, are held out",
+                f * 100.0
+            ),
+            Some(f),
+        )
+    };
+    let mut held_out: Vec<EpisodeRef> = shaped
+        .iter()
+        .filter(|s| s.valid)
+        .map(|s| EpisodeRef {
+            source: s.episode.source.clone(),
+            episode: s.episode.name.clone(),
+        })
+        .collect();
+    held_out.sort();
+    Split {
+        rule,
+        description,
+        valid_fraction,
+        train_episodes: shaped.len() - held_out.len(),
+        valid_episodes: held_out.len(),
+        held_out,
+    }
+}
+
+/// Keeps the split's draw independent of the window shuffle that uses the same seed.
+const SPLIT_SEED_SALT: u64 = 0x5b1d_7a11_d00d_5eed;
 
 /// Steps shards: each source's episodes in order, whole episodes up to about `shard_rows` rows.
 fn plan_jobs<'a>(shaped: &[Shaped], sources: &[&'a str], config: &BuildConfig) -> Vec<Job<'a>> {
@@ -254,6 +337,7 @@ fn run_job(
     shaped: &[Shaped],
     obs_dim: usize,
     action_dim: usize,
+    prev_action: PrevActionRule,
 ) -> Result<Shard> {
     match job {
         Job::Steps {
@@ -279,7 +363,7 @@ fn run_job(
         }
         Job::Windows { k, part, rows } => {
             let relative = format!("windows/k={k}/part-{part:05}.parquet");
-            let window = ContextWindow::new(*k, obs_dim, action_dim);
+            let window = ContextWindow::new(*k, obs_dim, action_dim, prev_action);
             let schema = tables::windows_schema(*k, window.token_dim(), action_dim);
             let batches = rows
                 .chunks(ROW_GROUP_ROWS)

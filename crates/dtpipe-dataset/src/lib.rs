@@ -21,8 +21,8 @@ pub mod read;
 mod tables;
 pub mod windows;
 
-pub use build::{BuildConfig, InputSource, VALID_MASK, build_dataset};
+pub use build::{BuildConfig, DEFAULT_VALID_FRACTION, InputSource, VALID_MASK, build_dataset};
 pub use hashing::sha256_file;
-pub use manifest::{MANIFEST_FILE, Manifest};
+pub use manifest::{EpisodeRef, MANIFEST_FILE, Manifest, Split, SplitRule};
 pub use output_dir::OutputDir;
 pub use windows::ContextWindow;

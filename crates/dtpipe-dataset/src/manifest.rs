@@ -5,12 +5,14 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
-use dtpipe_core::{FeatureStats, RewardSpec};
+pub use dtpipe_core::ObsKey;
+use dtpipe_core::{FeatureStats, PrevActionRule, RewardSpec};
 use serde::{Deserialize, Serialize};
 
 pub const MANIFEST_FILE: &str = "manifest.json";
 pub const FORMAT: &str = "dtpipe-dataset";
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: `prev_action` (the token rule of the windows) and the split's held-out episode list.
+pub const FORMAT_VERSION: u32 = 2;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
@@ -24,6 +26,8 @@ pub struct Manifest {
     /// obs ‖ previous action ‖ rtg.
     pub token_dim: usize,
     pub token_layout: Vec<String>,
+    /// When a token's previous action is zero (in the windows, and at inference).
+    pub prev_action: PrevActionRule,
     pub reward: RewardSpec,
     pub split: Split,
     pub counts: Counts,
@@ -55,19 +59,36 @@ pub struct InputInfo {
     pub masks: Vec<String>,
 }
 
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct ObsKey {
-    pub name: String,
-    pub dim: usize,
-    /// Where the key starts in the concatenated `obs` vector.
-    pub offset: usize,
+/// How the held-out episodes were chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SplitRule {
+    /// The episodes in robomimic's `valid` mask (some demo carried it).
+    Mask,
+    /// No demo carried the mask: a seeded `valid_fraction` of each source's episodes.
+    Fraction,
 }
 
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+/// One episode: its source tag and demo name.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+pub struct EpisodeRef {
+    pub source: String,
+    pub episode: String,
+}
+
+/// The train/valid split, decided once at preprocess: statistics and return percentiles are over
+/// the training episodes, and the trainer holds out exactly `held_out`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Split {
-    pub rule: String,
+    pub rule: SplitRule,
+    /// The rule in words.
+    pub description: String,
+    /// The fraction drawn under [`SplitRule::Fraction`] (what `--valid-fraction` asked for).
+    pub valid_fraction: Option<f64>,
     pub train_episodes: usize,
     pub valid_episodes: usize,
+    /// Sorted by (source, episode).
+    pub held_out: Vec<EpisodeRef>,
 }
 
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -121,22 +142,35 @@ pub struct WindowsTable {
 }
 
 impl Manifest {
-    /// Reads `<dir>/manifest.json` and checks its format version.
+    /// Reads `<dir>/manifest.json` and checks its format version (before the rest, so that an
+    /// older dataset is told to rerun preprocess rather than shown a missing field).
     pub fn load(dir: &Path) -> Result<Self> {
+        #[derive(Deserialize)]
+        struct Header {
+            format: String,
+            format_version: u32,
+        }
         let path = dir.join(MANIFEST_FILE);
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("cannot read {}", path.display()))?;
-        let manifest: Manifest = serde_json::from_str(&text)
+        let header: Header = serde_json::from_str(&text)
             .with_context(|| format!("{} is not a dtpipe manifest", path.display()))?;
-        if manifest.format != FORMAT || manifest.format_version != FORMAT_VERSION {
+        if header.format != FORMAT || header.format_version != FORMAT_VERSION {
             bail!(
-                "{}: format {} v{} is not {FORMAT} v{FORMAT_VERSION}",
+                "{}: format {} v{} is not {FORMAT} v{FORMAT_VERSION}; rerun `dtpipe preprocess` \
+                 with this dtpipe to rebuild the dataset",
                 path.display(),
-                manifest.format,
-                manifest.format_version
+                header.format,
+                header.format_version
             );
         }
-        Ok(manifest)
+        serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a dtpipe manifest", path.display()))
+    }
+
+    /// The held-out episodes as a set.
+    pub fn held_out(&self) -> std::collections::BTreeSet<EpisodeRef> {
+        self.split.held_out.iter().cloned().collect()
     }
 
     pub fn windows(&self, k: usize) -> Option<&WindowsTable> {

@@ -70,6 +70,75 @@ pub struct StepError {
     pub obs_key: String,
 }
 
+impl StepError {
+    /// Every value equal: the state, the free objects' velocities and the obs.
+    pub fn is_exact(&self) -> bool {
+        self.state.is_none_or(|s| s == 0.0)
+            && self.object_velocity.is_none_or(|v| v == 0.0)
+            && self.obs == 0.0
+    }
+
+    /// Within [`STATE_TOLERANCE`], [`OBJECT_VELOCITY_TOLERANCE`] and [`OBS_TOLERANCE`].
+    pub fn is_within_tolerance(&self) -> bool {
+        self.state.is_none_or(|s| s <= STATE_TOLERANCE)
+            && self
+                .object_velocity
+                .is_none_or(|v| v <= OBJECT_VELOCITY_TOLERANCE)
+            && self.obs <= OBS_TOLERANCE
+    }
+}
+
+/// A whole file's replay: every step's errors, tagged with the index of its demo.
+#[derive(Debug, Clone, Default)]
+pub struct ReplaySummary {
+    pub steps: Vec<(usize, StepError)>,
+}
+
+impl ReplaySummary {
+    pub fn exact_steps(&self) -> usize {
+        self.steps.iter().filter(|(_, e)| e.is_exact()).count()
+    }
+
+    /// The steps over tolerance, in replay order.
+    pub fn over_tolerance(&self) -> Vec<&(usize, StepError)> {
+        self.steps
+            .iter()
+            .filter(|(_, e)| !e.is_within_tolerance())
+            .collect()
+    }
+
+    pub fn state_errors(&self) -> Vec<f64> {
+        self.steps.iter().filter_map(|(_, e)| e.state).collect()
+    }
+
+    pub fn object_velocity_errors(&self) -> Vec<f64> {
+        self.steps
+            .iter()
+            .filter_map(|(_, e)| e.object_velocity)
+            .collect()
+    }
+
+    pub fn obs_errors(&self) -> Vec<f64> {
+        self.steps.iter().map(|(_, e)| e.obs).collect()
+    }
+}
+
+/// `p50 … p90 … p99 … max …` of `values` (nearest rank), or `-` when there are none.
+pub fn percentiles(mut values: Vec<f64>) -> String {
+    if values.is_empty() {
+        return "-".into();
+    }
+    values.sort_by(f64::total_cmp);
+    let at = |p: f64| values[((values.len() - 1) as f64 * p).round() as usize];
+    format!(
+        "p50 {:.2e}  p90 {:.2e}  p99 {:.2e}  max {:.2e}",
+        at(0.5),
+        at(0.9),
+        at(0.99),
+        at(1.0)
+    )
+}
+
 /// The gripper ramp before each step, from the recorded gripper actions.
 pub fn gripper_ramp(actions: &[f64], action_dim: usize, speed: f64) -> Vec<f64> {
     let mut g = 0.0f64;

@@ -4,7 +4,9 @@
 use anyhow::{Context, Result, bail, ensure};
 use dtpipe_envs::controllers::{self, Controller, Skill, Task};
 use dtpipe_envs::{Info, Obs};
-use dtpipe_runtime::{ActionSelection, Episode, EpisodeOptions, Policy, PolicyMeta, TargetReturn};
+use dtpipe_runtime::{
+    ActionSelection, EpisodeContext, EpisodeOptions, Policy, PolicyMeta, TargetReturn,
+};
 
 /// One episode of an evaluation, as an agent sees it at its start.
 #[derive(Debug, Clone, Copy)]
@@ -104,7 +106,7 @@ pub struct PolicyAgent<'p> {
     policy: &'p Policy,
     layout: ObsLayout,
     selection: ActionSelection,
-    episodes: Vec<Option<Episode>>,
+    episodes: Vec<Option<EpisodeContext>>,
     /// Time spent in forward passes (what "policy ms per step" reports).
     pub forward_time: std::time::Duration,
     pub forward_calls: u64,
@@ -150,7 +152,7 @@ impl Agent for PolicyAgent<'_> {
             .map(|o| self.layout.flatten(o))
             .collect::<Result<_>>()?;
         // act_batch steps a contiguous slice: move the live episodes out and back.
-        let mut live: Vec<Episode> = slots
+        let mut live: Vec<EpisodeContext> = slots
             .iter()
             .map(|&s| {
                 self.episodes[s]
@@ -184,7 +186,7 @@ impl Agent for PolicyAgent<'_> {
         if !self.policy.meta().use_rtg {
             return None;
         }
-        self.episodes[slot].as_ref().map(Episode::rtg)
+        self.episodes[slot].as_ref().map(EpisodeContext::rtg)
     }
 }
 
@@ -262,24 +264,35 @@ mod tests {
             })
             .collect();
         PolicyMeta {
-            format_version: 1,
+            format_version: dtpipe_core::POLICY_FORMAT_VERSION,
             dtpipe_version: "0.1.0".into(),
             trained_with: "0.1.0".into(),
-            method: "dt".into(),
+            method: dtpipe_core::Method::Dt,
             obs_dim: offset,
             obs_keys,
             action_dim: 7,
             context: 3,
             head: HeadKind::Gmm,
             modes: 5,
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+            use_prev_action: true,
             use_rtg: true,
+            prev_action: dtpipe_core::PrevActionRule::Episode,
             target_returns: vec![0.0; 101],
-            reward: serde_json::Value::Null,
-            env_args: serde_json::Value::Null,
-            schedule: serde_json::Value::Null,
+            reward: dtpipe_core::RewardSpec::default(),
+            env_args: serde_json::Map::new(),
+            schedule: dtpipe_core::PolicySchedule {
+                steps: 0,
+                batch: 1,
+                seed: 0,
+                lr: 1e-3,
+                warmup_steps: 0,
+                schedule: dtpipe_core::Schedule::Constant,
+                checkpoint_step: None,
+            },
             manifest_sha256: String::new(),
             opset: 17,
-            raw: Default::default(),
         }
     }
 

@@ -93,10 +93,7 @@ pub fn task_of_env_args(env_args: &Value) -> Result<Task> {
 /// The source tag and `env_args` to evaluate `meta`'s policy in: `source`'s, or the first
 /// source's (as robomimic's authors evaluate policies trained on combined datasets).
 pub fn choose_env_args(meta: &PolicyMeta, source: Option<&str>) -> Result<(String, Value)> {
-    let sources = meta
-        .env_args
-        .as_object()
-        .context("the policy's `dtpipe.env_args` metadata is not an object of sources")?;
+    let sources = &meta.env_args;
     let tags: Vec<&str> = sources.keys().map(String::as_str).collect();
     let (tag, args) = match source {
         Some(tag) => sources.get_key_value(tag).with_context(|| {
@@ -162,8 +159,7 @@ pub fn run(
                     task.name()
                 );
             }
-            let reward: RewardSpec = serde_json::from_value(meta.reward.clone())
-                .with_context(|| format!("{}: metadata `dtpipe.reward`", path.display()))?;
+            let reward: RewardSpec = meta.reward;
             ensure!(!targets.is_empty(), "no target return to evaluate");
             let targets = if meta.use_rtg {
                 targets

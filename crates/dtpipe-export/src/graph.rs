@@ -26,12 +26,15 @@
 //! Folding and the rewritten softmax round differently from the trainer; the export's own check
 //! and the parity tests hold the outputs to 1e-4 · max(1, |tch|).
 
-use anyhow::{Result, bail, ensure};
+use anyhow::{Result, bail};
 use tract_onnx::pb;
 use tract_onnx::pb::tensor_proto::DataType;
 
+use dtpipe_core::policy::graph_inputs;
+use dtpipe_core::{HeadKind as Head, RunConfig};
+
+use crate::checkpoint::Checkpoint;
 use crate::onnx::{Builder, Dim, attr_float, attr_int, attr_ints, attr_string, value_info};
-use crate::run::{Checkpoint, Head, RunConfig};
 
 /// Added to masked attention scores (the trainer's `MASK_VALUE`).
 pub const MASK_VALUE: f32 = -1e9;
@@ -41,17 +44,6 @@ pub const EXP_FLOOR: f32 = -80.0;
 pub const LAYER_NORM_EPS: f32 = 1e-5;
 /// The opsets the graph can be written for.
 pub const OPSETS: std::ops::RangeInclusive<i64> = 17..=21;
-
-pub const INPUTS: [&str; 4] = ["obs", "prev_action", "rtg", "pad_mask"];
-
-/// The graph's output names for a head, in order.
-pub fn output_names(head: Head) -> &'static [&'static str] {
-    match head {
-        Head::Gmm => &["means", "log_stds", "logits"],
-        Head::Gaussian => &["mean", "log_std"],
-        Head::Deterministic => &["action"],
-    }
-}
 
 /// The IR version that goes with an opset (onnx's release table: opset 17–18 came with IR 8,
 /// 19–20 with IR 9, 21 with IR 10).
@@ -407,7 +399,7 @@ pub fn build_graph(c: &RunConfig, ckpt: &Checkpoint, opset: i64) -> Result<pb::G
         );
     }
     let m = &c.model;
-    let head = c.head()?;
+    let head = c.head();
     let (s, a, dt, d, k) = (m.obs_dim, m.action_dim, m.token_dim, m.d_model, m.context);
     let mut net = Net {
         b: Builder::default(),
@@ -510,14 +502,14 @@ pub fn build_graph(c: &RunConfig, ckpt: &Checkpoint, opset: i64) -> Result<pb::G
     let (h, ln) = net.layer_norm(&h, "ln_final", d)?;
 
     // The head's parameters, each from its rows of the head's linear layer.
-    let (mm, outputs) = (m.modes, output_names(head));
+    let (mm, outputs) = (m.modes, head.outputs(m.modes, a));
     let head_out = match head {
         Head::Gmm => mm * (2 * a + 1),
         Head::Gaussian => 2 * a,
         Head::Deterministic => a,
     };
     let (lo, hi) = (m.log_std_min, m.log_std_max);
-    let out_info = match head {
+    match head {
         Head::Gmm => {
             let ma = mm * a;
             let means = net.head_rows(&h, &ln, "head.means_flat", d, head_out, 0..ma)?;
@@ -526,25 +518,17 @@ pub fn build_graph(c: &RunConfig, ckpt: &Checkpoint, opset: i64) -> Result<pb::G
             let bounded = net.bound_log_std(&raw, "head.log_stds_flat", lo, hi);
             net.reshape(&bounded, "log_stds", &[0, 0, mm as i64, a as i64]);
             net.head_rows(&h, &ln, "logits", d, head_out, 2 * ma..2 * ma + mm)?;
-            vec![
-                vec![Dim::Fixed(mm), Dim::Fixed(a)],
-                vec![Dim::Fixed(mm), Dim::Fixed(a)],
-                vec![Dim::Fixed(mm)],
-            ]
         }
         Head::Gaussian => {
             net.head_rows(&h, &ln, "mean", d, head_out, 0..a)?;
             let raw = net.head_rows(&h, &ln, "head.log_std_raw", d, head_out, a..2 * a)?;
             net.bound_log_std(&raw, "log_std", lo, hi);
-            vec![vec![Dim::Fixed(a)], vec![Dim::Fixed(a)]]
         }
         Head::Deterministic => {
             let pre = net.head_rows(&h, &ln, "head.action_pre", d, head_out, 0..a)?;
             net.b.op("Tanh", "action", &[&pre], vec![]);
-            vec![vec![Dim::Fixed(a)]]
         }
-    };
-    ensure!(out_info.len() == outputs.len(), "head outputs out of sync");
+    }
 
     let bs = || vec![Dim::Symbol("batch"), Dim::Symbol("seq")];
     let with = |tail: Vec<Dim>| {
@@ -552,16 +536,22 @@ pub fn build_graph(c: &RunConfig, ckpt: &Checkpoint, opset: i64) -> Result<pb::G
         v.extend(tail);
         v
     };
-    let input = vec![
-        value_info("obs", DataType::Float, &with(vec![Dim::Fixed(s)])),
-        value_info("prev_action", DataType::Float, &with(vec![Dim::Fixed(a)])),
-        value_info("rtg", DataType::Float, &with(vec![Dim::Fixed(1)])),
-        value_info("pad_mask", DataType::Bool, &bs()),
-    ];
+    let fixed = |dims: &[usize]| dims.iter().map(|&n| Dim::Fixed(n)).collect::<Vec<_>>();
+    let input = graph_inputs(s, a)
+        .iter()
+        .map(|(name, dims)| {
+            // pad_mask, the one input without trailing dims, is the bool one.
+            let dt = if dims.is_empty() {
+                DataType::Bool
+            } else {
+                DataType::Float
+            };
+            value_info(name, dt, &with(fixed(dims)))
+        })
+        .collect();
     let output = outputs
         .iter()
-        .zip(out_info)
-        .map(|(name, tail)| value_info(name, DataType::Float, &with(tail)))
+        .map(|(name, dims)| value_info(name, DataType::Float, &with(fixed(dims))))
         .collect();
     let Net { b, .. } = net;
     Ok(pb::GraphProto {

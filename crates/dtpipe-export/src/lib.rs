@@ -7,24 +7,26 @@
 //! outputs the head's parameters at every position. Its metadata carries what a runtime needs:
 //! obs keys and dims, K, head, the training returns' percentiles, reward spec, `env_args`.
 //!
-//! This crate does not link libtorch and does not run the graph: checking the export against the
-//! tch model is the job of `dtpipe export-onnx` (which links both), running it that of
-//! `dtpipe-runtime`.
+//! This crate does not link libtorch and does not run the graph (that is `dtpipe-runtime`'s
+//! job), except behind the `verify` feature: [`verify`] runs the exported graph in tract against
+//! the trainer's tch model, the one comparison `dtpipe export-onnx` and the parity tests share.
 
+pub mod checkpoint;
 pub mod graph;
 pub mod metadata;
 pub mod onnx;
-pub mod run;
+#[cfg(feature = "verify")]
+pub mod verify;
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use dtpipe_core::{RunConfig, checkpoint_path};
 use prost::Message;
 use tract_onnx::pb;
 
-pub use graph::{INPUTS, OPSETS, output_names};
-pub use metadata::{POLICY_FORMAT, POLICY_FORMAT_VERSION};
-pub use run::{Checkpoint, Head, RunConfig, checkpoint_path};
+pub use checkpoint::Checkpoint;
+pub use graph::OPSETS;
 
 /// The opset written unless told otherwise.
 pub const DEFAULT_OPSET: i64 = 17;
@@ -85,7 +87,7 @@ pub fn build_model(
     opts: &ExportOptions,
 ) -> Result<pb::ModelProto> {
     let graph = graph::build_graph(config, ckpt, opts.opset)?;
-    let props = metadata::metadata(config, ckpt, opts.opset)?;
+    let props = metadata::metadata(config, ckpt, opts.opset);
     Ok(pb::ModelProto {
         ir_version: graph::ir_version(opts.opset),
         opset_import: vec![pb::OperatorSetIdProto {
@@ -98,7 +100,8 @@ pub fn build_model(
         model_version: 1,
         doc_string: format!(
             "dtpipe {} policy trained with method {}",
-            config.model.head, config.method
+            config.model.head.name(),
+            config.method.name()
         ),
         graph: Some(graph),
         metadata_props: metadata::to_proto(&props),

@@ -10,10 +10,12 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use dtpipe_export::{ExportOptions, export_run};
-use dtpipe_runtime::{
-    ActionSelection, EpisodeOptions, ForwardInput, HeadKind, Policy, TargetReturn,
-};
+use std::collections::HashMap;
+
+use dtpipe_core::RunConfig;
+use dtpipe_dataset::{Manifest, read};
+use dtpipe_export::{ExportOptions, export_run, verify};
+use dtpipe_runtime::{ActionSelection, ContextSpec, EpisodeContext, HeadKind, Policy};
 use dtpipe_train::config::{HeadKind as TrainHead, Method, Preset, TrainConfig};
 use dtpipe_train::{DecisionTransformer, ModelOverrides, TrainOptions, load_run_model, train};
 use tch::{Device, Kind, Tensor};
@@ -63,6 +65,7 @@ fn train_run(
 /// One dataset and the runs trained on it, shared by the tests.
 struct Runs {
     _tmp: tempfile::TempDir,
+    data: PathBuf,
     dt_gmm: PathBuf,
     bc_gaussian: PathBuf,
     dt_deterministic: PathBuf,
@@ -84,6 +87,7 @@ fn runs() -> &'static Runs {
         );
         Runs {
             _tmp: tmp,
+            data,
             dt_gmm,
             bc_gaussian,
             dt_deterministic,
@@ -96,49 +100,21 @@ fn to_vec(t: &Tensor) -> Vec<f32> {
 }
 
 /// Worst |tract − tch| / max(1, |tch|) over every output value for windows of `lens` tokens
-/// right-padded to `seq`.
+/// right-padded to `seq`, drawn around the run's normalization statistics.
 fn worst_difference(
+    config: &RunConfig,
     model: &DecisionTransformer,
     policy: &Policy,
     seq: usize,
     lens: &[usize],
 ) -> f64 {
-    let meta = policy.meta();
-    let (s, a) = (meta.obs_dim as i64, meta.action_dim as i64);
-    let (b, l) = (lens.len() as i64, seq as i64);
-    let obs = Tensor::randn([b, l, s], (Kind::Float, Device::Cpu));
-    let prev = Tensor::rand([b, l, a], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
-    let rtg = Tensor::rand([b, l, 1], (Kind::Float, Device::Cpu)) * 500.0;
-    let pad: Vec<bool> = lens
-        .iter()
-        .flat_map(|&n| (0..seq).map(move |t| t >= n))
-        .collect();
-    let pad_t = Tensor::from_slice(&pad).view([b, l]);
-    let tokens = Tensor::cat(&[&obs, &prev, &rtg], -1);
-    let reference = tch::no_grad(|| model.forward(&tokens, &pad_t, false));
-    let got = policy
-        .forward(&ForwardInput {
-            batch: lens.len(),
-            seq,
-            obs: to_vec(&obs),
-            prev_action: to_vec(&prev),
-            rtg: to_vec(&rtg),
-            pad_mask: pad,
-        })
-        .unwrap();
-    let mut worst = 0.0f64;
-    for (name, t) in reference.named() {
-        let want = to_vec(t);
-        let out = got.get(name).unwrap();
-        let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
-        assert_eq!(out.shape, shape, "output `{name}`");
-        for (w, h) in want.iter().zip(&out.data) {
-            let rel = f64::from((w - h).abs()) / f64::from(w.abs()).max(1.0);
-            assert!(!rel.is_nan(), "output `{name}`: NaN");
-            worst = worst.max(rel);
-        }
-    }
-    worst
+    let m = &config.model;
+    let windows =
+        verify::random_windows(&config.normalization, m.obs_dim, m.action_dim, seq, lens).unwrap();
+    verify::compare(model, policy, &windows)
+        .unwrap()
+        .worst
+        .relative
 }
 
 fn exported(run: &Path, opset: i64) -> Policy {
@@ -157,7 +133,7 @@ fn check_parity(run: &Path, opset: i64) {
         cases.push((1, vec![1, 1, 1]));
     }
     for (seq, lens) in cases {
-        let worst = worst_difference(&model, &policy, seq, &lens);
+        let worst = worst_difference(&config, &model, &policy, seq, &lens);
         assert!(
             worst <= TOLERANCE,
             "{}: opset {opset}, seq {seq}, lens {lens:?}: worst relative difference {worst:.2e}",
@@ -182,9 +158,14 @@ fn gaussian_and_deterministic_heads_match_tch() {
     check_parity(&runs().dt_deterministic, 17);
 }
 
+/// Every episode of the fixture's dataset, driven through a runtime context along its recorded
+/// steps (its observations, the demo's actions recorded after each step, its shaped rewards):
+/// the runtime's mode action at each step equals tch's on the `windows/k=K` row of the dataset
+/// that covers the same steps. The windows come from preprocess, not from the runtime.
 #[test]
-fn a_runtime_episode_acts_like_tch_on_the_same_windows() {
-    let run = &runs().dt_gmm;
+fn a_runtime_context_acts_like_tch_on_the_datasets_windows() {
+    let r = runs();
+    let run = &r.dt_gmm;
     let (config, _vs, model) = load_run_model(run, "last", Device::Cpu).unwrap();
     let policy = exported(run, 17);
     let (s, a, k) = (
@@ -192,49 +173,62 @@ fn a_runtime_episode_acts_like_tch_on_the_same_windows() {
         config.model.action_dim,
         config.model.context,
     );
-    let mut episode = policy
-        .episode(EpisodeOptions {
-            target: TargetReturn::default(),
-            selection: ActionSelection::Mode,
-            seed: 0,
-        })
-        .unwrap();
-    let target = config.target_returns[95];
-    assert_eq!(episode.rtg(), target);
-    // The history as the training windows lay it out: obs_t, a_{t−1} (zero at t = 0), R̂_t.
-    let mut tokens: Vec<Vec<f32>> = Vec::new();
-    let mut prev = vec![0.0f32; a];
-    let mut rtg = target;
-    for t in 0..(2 * k + 1) {
-        let x = t as f32 * 0.25;
-        let obs = vec![x.sin(), x.cos(), t as f32 / 20.0];
-        assert_eq!(obs.len(), s);
-        let action = policy.act(&mut episode, &obs).unwrap();
-
-        let mut token = obs.clone();
-        token.extend_from_slice(&prev);
-        token.push(rtg);
-        tokens.push(token);
-        let window = &tokens[tokens.len().saturating_sub(k)..];
-        let l = window.len() as i64;
-        let flat: Vec<f32> = window.concat();
-        let x = Tensor::from_slice(&flat).view([1, l, (s + a + 1) as i64]);
-        let pad = Tensor::zeros([1, l], (Kind::Bool, Device::Cpu));
-        let mode = tch::no_grad(|| model.forward(&x, &pad, false).mode());
-        let want = to_vec(&mode.select(1, l - 1));
-        for (w, h) in want.iter().zip(&action) {
-            assert!(
-                (w - h).abs() <= 1e-4,
-                "step {t}: runtime {action:?}, tch {want:?}"
-            );
-        }
-        assert_eq!(episode.len(), (t + 1).min(k));
-
-        let reward = if t % 3 == 2 { 1.0 } else { 0.0 };
-        episode.observe_reward(reward).unwrap();
-        rtg -= reward;
-        prev = action;
+    let d = config.model.token_dim;
+    assert_eq!(policy.meta().prev_action, config.data.prev_action);
+    let manifest = Manifest::load(&r.data).unwrap();
+    let mut windows = read::WindowRows::default();
+    for shard in &manifest.windows(k).unwrap().shards {
+        let rows = read::read_windows(&r.data.join(&shard.path)).unwrap();
+        windows.episode.extend(rows.episode);
+        windows.t.extend(rows.t);
+        windows.tokens.extend(rows.tokens);
     }
+    let row_of: HashMap<(String, i32), usize> = (0..windows.t.len())
+        .map(|i| ((windows.episode[i].clone(), windows.t[i]), i))
+        .collect();
+    let mut compared = 0;
+    for shard in &manifest.steps.shards {
+        let steps = read::read_steps(&r.data.join(&shard.path)).unwrap();
+        let mut ctx: Option<EpisodeContext> = None;
+        for i in 0..steps.t.len() {
+            let t = steps.t[i] as usize;
+            if t == 0 {
+                let spec = ContextSpec::of(policy.meta());
+                let target = steps.rtg[i];
+                ctx = Some(EpisodeContext::from_spec(
+                    spec,
+                    target,
+                    ActionSelection::Mode,
+                    0,
+                ));
+            }
+            let ctx = ctx.as_mut().unwrap();
+            ctx.push(&steps.obs[i * s..(i + 1) * s]);
+            let action = policy
+                .next_actions(std::slice::from_mut(ctx))
+                .unwrap()
+                .remove(0);
+
+            let len = ctx.len();
+            let row = row_of[&(steps.episode[i].clone(), (t + 1 - len) as i32)];
+            let window = &windows.tokens[row * k * d..(row * k + len) * d];
+            let x = Tensor::from_slice(window).view([1, len as i64, d as i64]);
+            let pad = Tensor::zeros([1, len as i64], (Kind::Bool, Device::Cpu));
+            let mode = tch::no_grad(|| model.forward(&x, &pad, false).mode());
+            let want = to_vec(&mode.select(1, len as i64 - 1));
+            for (w, h) in want.iter().zip(&action) {
+                assert!(
+                    (w - h).abs() <= 1e-4,
+                    "{} step {t}: runtime {action:?}, tch {want:?}",
+                    steps.episode[i]
+                );
+            }
+            ctx.record_action(&steps.action[i * a..(i + 1) * a]);
+            ctx.observe_reward(steps.reward[i]).unwrap();
+            compared += 1;
+        }
+    }
+    assert_eq!(compared, manifest.counts.steps);
 }
 
 #[test]
@@ -243,21 +237,22 @@ fn metadata_describes_the_run() {
     let config = dtpipe_train::RunConfig::load(run).unwrap();
     let policy = exported(run, 17);
     let meta = policy.meta();
-    assert_eq!(meta.format_version, 1);
+    assert_eq!(meta.format_version, 2);
+    assert_eq!(meta.prev_action, config.data.prev_action);
     assert_eq!(meta.head, HeadKind::Gmm);
     assert_eq!(meta.modes, config.model.modes);
     assert_eq!(meta.context, 4);
     assert_eq!(meta.obs_dim, common::OBS_DIM);
     assert_eq!(meta.action_dim, common::ACTION_DIM);
-    assert_eq!(meta.method, "dt");
+    assert_eq!(meta.method, Method::Dt);
     assert_eq!(meta.target_returns, config.target_returns);
     assert_eq!(meta.manifest_sha256, config.data.manifest_sha256);
     assert_eq!(meta.obs_keys.len(), 1);
     assert_eq!(meta.obs_keys[0].name, "object");
     assert_eq!(meta.env_args["ph"]["env_name"], "Toy");
-    assert_eq!(meta.reward["bonus_horizon"], 500);
-    assert_eq!(meta.schedule["steps"], 30);
-    assert_eq!(meta.schedule["checkpoint_step"], 30);
+    assert_eq!(meta.reward, config.data.reward);
+    assert_eq!(meta.schedule.steps, 30);
+    assert_eq!(meta.schedule.checkpoint_step, Some(30));
     assert_eq!(meta.opset, 17);
 }
 

@@ -11,11 +11,14 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Mutex;
 
-use dtpipe_export::run::{Checkpoint, RunConfig, Weight};
-use dtpipe_export::{ExportOptions, build_model};
-use dtpipe_runtime::{ForwardInput, Policy, PolicyOptions};
-use dtpipe_train::config::{HeadKind, ModelConfig, Normalization, Preset};
-use dtpipe_train::model::{DecisionTransformer, HeadOutput};
+use dtpipe_core::run::{DataInfo, ObsKey, RUN_FORMAT, RUN_FORMAT_VERSION, RunConfig};
+use dtpipe_core::{
+    HeadKind, Method, ModelConfig, Normalization, Preset, PrevActionRule, RewardSpec, TrainConfig,
+};
+use dtpipe_export::checkpoint::{Checkpoint, Weight};
+use dtpipe_export::{ExportOptions, build_model, verify};
+use dtpipe_runtime::{Policy, PolicyOptions};
+use dtpipe_train::model::DecisionTransformer;
 use dtpipe_train::run::model_tensors;
 use prost::Message;
 use tch::{Device, Kind, Tensor, nn};
@@ -26,22 +29,6 @@ const ACTION_DIM: usize = 7;
 
 fn to_vec(t: &Tensor) -> Vec<f32> {
     Vec::<f32>::try_from(t.to_kind(Kind::Float).contiguous().flatten(0, -1)).unwrap()
-}
-
-/// Worst |other − tch| / max(1, |tch|) over every output value (NaN fails).
-fn worst_difference(reference: &HeadOutput, other: impl Fn(&str) -> Vec<f32>) -> f64 {
-    let mut worst = 0.0f64;
-    for (name, t) in reference.named() {
-        let want = to_vec(t);
-        let have = other(name);
-        assert_eq!(want.len(), have.len(), "output `{name}`");
-        for (w, h) in want.iter().zip(&have) {
-            let rel = f64::from((w - h).abs()) / f64::from(w.abs()).max(1.0);
-            assert!(!rel.is_nan(), "output `{name}`: NaN");
-            worst = worst.max(rel);
-        }
-    }
-    worst
 }
 
 /// Training-like statistics: obs around 0.5 ± 0.2, actions around 0 ± 0.5, returns-to-go
@@ -73,7 +60,7 @@ fn normalization(config: &ModelConfig) -> Normalization {
 /// The export's view of the run: the fields of `config.json` it reads.
 fn run_config(config: &ModelConfig, norm: &Normalization) -> RunConfig {
     let mut offset = 0;
-    let keys: Vec<serde_json::Value> = [
+    let obs_keys: Vec<ObsKey> = [
         ("robot0_eef_pos", 3),
         ("robot0_eef_quat", 4),
         ("robot0_gripper_qpos", 2),
@@ -82,27 +69,43 @@ fn run_config(config: &ModelConfig, norm: &Normalization) -> RunConfig {
     .iter()
     .map(|&(name, dim)| {
         offset += dim;
-        serde_json::json!({"name": name, "dim": dim, "offset": offset - dim})
+        ObsKey {
+            name: name.into(),
+            dim,
+            offset: offset - dim,
+        }
     })
     .collect();
-    serde_json::from_value(serde_json::json!({
-        "format": "dtpipe-run",
-        "format_version": 1,
-        "dtpipe_version": "0.1.0",
-        "method": "dt",
-        "model": config,
-        "normalization": norm,
-        "train": {"steps": 0, "batch": 256, "seed": 0, "lr": 5e-4, "warmup_steps": 0,
-                  "schedule": "constant"},
-        "data": {
-            "manifest_sha256": "00".repeat(32),
-            "obs_keys": keys,
-            "reward": {"kind": "semi-sparse"},
-            "env_args": {}
+    RunConfig {
+        format: RUN_FORMAT.into(),
+        format_version: RUN_FORMAT_VERSION,
+        dtpipe_version: "0.1.0".into(),
+        method: Method::Dt,
+        model: config.clone(),
+        normalization: norm.clone(),
+        train: TrainConfig::default(),
+        data: DataInfo {
+            dir: "fresh".into(),
+            manifest_sha256: "00".repeat(32),
+            obs_keys,
+            obs_dim: config.obs_dim,
+            action_dim: config.action_dim,
+            token_dim: config.token_dim,
+            context: config.context,
+            prev_action: PrevActionRule::Episode,
+            train_windows: 0,
+            valid_windows: 0,
+            train_episodes: 0,
+            valid_episodes: 0,
+            split_rule: "none".into(),
+            filter_threshold: None,
+            reward: RewardSpec::default(),
+            env_args: serde_json::Map::new(),
         },
-        "target_returns": (0..=100).map(|p| 5.0 * p as f32).collect::<Vec<_>>()
-    }))
-    .expect("run config")
+        target_returns: (0..=100).map(|p| 5.0 * p as f32).collect(),
+        device: "cpu".into(),
+        threads: 1,
+    }
 }
 
 /// `qkv_gain` multiplies every block's q/k/v weights: large gains make the attention scores
@@ -151,53 +154,34 @@ fn check(preset: Preset, k: usize, qkv_gain: f64) {
     .expect("export");
     let policy = Policy::from_bytes_with(&proto.encode_to_vec(), PolicyOptions::default())
         .expect("policy loads");
-    let m = &norm;
     // (seq, lens): full windows (the fixed-shape plan), then shorter ones (the symbolic plan).
     let mut cases = vec![(k, vec![k, 1, k.div_ceil(2)])];
     if k > 2 {
         cases.push((k - 2, vec![k - 2, 2]));
     }
     for (seq, lens) in cases {
-        let (b, l) = (lens.len() as i64, seq as i64);
-        let part = |lo: usize, hi: usize| {
-            let z = Tensor::randn([b, l, (hi - lo) as i64], (Kind::Float, Device::Cpu));
-            z * Tensor::from_slice(&m.std[lo..hi]) + Tensor::from_slice(&m.mean[lo..hi])
-        };
-        let obs = part(0, OBS_DIM);
-        let prev = part(OBS_DIM, OBS_DIM + ACTION_DIM).clamp(-1.0, 1.0);
-        let rtg = part(OBS_DIM + ACTION_DIM, config.token_dim);
-        let pad: Vec<bool> = lens
-            .iter()
-            .flat_map(|&n| (0..seq).map(move |t| t >= n))
-            .collect();
-        let pad_t = Tensor::from_slice(&pad).view([b, l]);
-        let tokens = Tensor::cat(&[&obs, &prev, &rtg], -1);
-        let reference = tch::no_grad(|| model.forward(&tokens, &pad_t, false));
+        let windows = verify::random_windows(&norm, OBS_DIM, ACTION_DIM, seq, &lens).unwrap();
+        let c = verify::compare(&model, &policy, &windows).expect("tract forward");
         // How far tch moves by itself when its inputs move by 2e-7 relative (about one f32
         // rounding): sharp attention amplifies rounding, and no runtime can beat that.
-        let nudged = tch::no_grad(|| model.forward(&(&tokens * (1.0 + 2e-7)), &pad_t, false));
-        let nudged: HashMap<&str, Vec<f32>> = nudged
-            .named()
-            .into_iter()
-            .map(|(n, t)| (n, to_vec(t)))
-            .collect();
-        let sensitivity = worst_difference(&reference, |name| nudged[name].clone());
+        let nudged =
+            tch::no_grad(|| model.forward(&(&windows.tokens * (1.0 + 2e-7)), &windows.pad, false));
+        let sensitivity = verify::worst_difference(&c.reference, |name| {
+            nudged
+                .named()
+                .into_iter()
+                .find(|(n, _)| *n == name)
+                .map(|(_, t)| to_vec(t))
+        })
+        .unwrap()
+        .relative;
         let tolerance = TOLERANCE.max(3.0 * sensitivity);
-        let got = policy
-            .forward(&ForwardInput {
-                batch: lens.len(),
-                seq,
-                obs: to_vec(&obs),
-                prev_action: to_vec(&prev),
-                rtg: to_vec(&rtg),
-                pad_mask: pad,
-            })
-            .expect("tract forward");
-        let worst = worst_difference(&reference, |name| got.get(name).unwrap().data.clone());
+        let worst = c.worst.relative;
         assert!(
             worst <= tolerance,
             "{preset:?}, K = {k}, seq {seq}, lens {lens:?}: worst |tract − tch| / max(1, |tch|) \
-             = {worst:.2e} > {tolerance:.1e} (tch's own sensitivity {sensitivity:.1e})"
+             = {worst:.2e} > {tolerance:.1e} (tch's own sensitivity {sensitivity:.1e}; {})",
+            c.worst
         );
     }
     assert_eq!(

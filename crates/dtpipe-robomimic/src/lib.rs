@@ -15,13 +15,16 @@
 //! The reader validates what it reads (ranks, lengths, finite values, action range) and every
 //! error names the file, the demo and the key. The writer writes to a temporary file and renames
 //! it when complete. This crate is the only one that links HDF5; it knows nothing of Parquet,
-//! rewards shaping or models. [`synthetic`] makes small files of this layout without a simulator.
+//! rewards shaping or models. [`read_episodes`] turns a file's demos into the `Episode`s every later
+//! stage uses. [`synthetic`] makes small files of this layout without a simulator.
 
+mod episodes;
 mod error;
 mod reader;
 pub mod synthetic;
 mod writer;
 
+pub use episodes::{InputShape, read_episodes};
 pub use error::DataError;
 pub use reader::{DemoArrays, RobomimicFile, sort_demo_names};
 pub use writer::{DemoRecord, RobomimicWriter};

@@ -25,7 +25,7 @@ mod common;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use dtpipe_runtime::{Episode, EpisodeOptions, Policy, PolicyOptions};
+use dtpipe_runtime::{EpisodeContext, EpisodeOptions, Policy, PolicyOptions};
 use prost::Message;
 
 struct Args {
@@ -129,7 +129,7 @@ fn obs(obs_dim: usize, e: usize, t: usize) -> Vec<f32> {
 fn time_tract(policy: &Policy, batch: usize, args: &Args) -> Timing {
     let meta = policy.meta();
     let (s, k) = (meta.obs_dim, meta.context);
-    let mut episodes: Vec<Episode> = (0..batch)
+    let mut episodes: Vec<EpisodeContext> = (0..batch)
         .map(|e| {
             policy
                 .episode(EpisodeOptions {
@@ -139,7 +139,7 @@ fn time_tract(policy: &Policy, batch: usize, args: &Args) -> Timing {
                 .expect("episode")
         })
         .collect();
-    let step = |episodes: &mut [Episode], t: usize| {
+    let step = |episodes: &mut [EpisodeContext], t: usize| {
         let observations: Vec<Vec<f32>> = (0..batch).map(|e| obs(s, e, t)).collect();
         let refs: Vec<&[f32]> = observations.iter().map(Vec::as_slice).collect();
         let actions = policy.act_batch(episodes, &refs).expect("act_batch");

@@ -1,12 +1,15 @@
 //! An episode's context (the last K observations, previous actions and returns-to-go), the
 //! target-return strategy, and action selection from the head's parameters.
 //!
-//! Token t is `obs_t ‖ a_{t−1} ‖ R̂_t` as in training: the first token's previous action is zero,
-//! `R̂_0` is the target return and every observed reward is subtracted from it.
+//! Token t is `obs_t ‖ a_{t−1} ‖ R̂_t` as in training, built by the same functions as the
+//! dataset's windows (`dtpipe_core::token`) under the policy's previous-action rule: `episode`
+//! zeroes only the episode's first previous action, `window` also the oldest token's once the
+//! context slides. `R̂_0` is the target return and every observed reward is subtracted from it.
 
 use std::collections::VecDeque;
 
 use anyhow::{Result, bail, ensure};
+use dtpipe_core::{PrevActionRule, write_token};
 
 use crate::meta::{HeadKind, PolicyMeta};
 use crate::policy::{ForwardInput, Outputs, Policy};
@@ -60,40 +63,83 @@ pub struct EpisodeOptions {
     pub seed: u64,
 }
 
-/// One episode's rolling context.
+/// What an episode context needs to know of its policy: the token's sizes, K and the rule for
+/// previous actions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ContextSpec {
+    pub context: usize,
+    pub obs_dim: usize,
+    pub action_dim: usize,
+    pub prev_action: PrevActionRule,
+}
+
+impl ContextSpec {
+    pub fn of(meta: &PolicyMeta) -> Self {
+        Self {
+            context: meta.context,
+            obs_dim: meta.obs_dim,
+            action_dim: meta.action_dim,
+            prev_action: meta.prev_action,
+        }
+    }
+}
+
+/// One episode's rolling context: the last K observations, the action taken before each of
+/// their steps, and their returns-to-go. The model inputs it builds ([`Self::write_input`]) use
+/// the same token functions as the dataset's training windows (`dtpipe_core::token`), under the
+/// rule the policy was trained with.
 #[derive(Debug, Clone)]
-pub struct Episode {
-    context: usize,
-    obs_dim: usize,
-    action_dim: usize,
+pub struct EpisodeContext {
+    spec: ContextSpec,
     obs: VecDeque<Vec<f32>>,
-    prev_action: VecDeque<Vec<f32>>,
+    /// The action taken at the step before each token's (`None` at the episode's first step).
+    before: VecDeque<Option<Vec<f32>>>,
     rtg: VecDeque<f32>,
     target_return: f32,
     current_rtg: f32,
-    last_action: Vec<f32>,
+    last_action: Option<Vec<f32>>,
     steps: u64,
     selection: ActionSelection,
     rng: Rng,
 }
 
-impl Episode {
+/// A token dropped from the front of a full context, kept to undo a failed step.
+type Dropped = (Vec<f32>, Option<Vec<f32>>, f32);
+
+impl EpisodeContext {
     pub fn new(meta: &PolicyMeta, opts: EpisodeOptions) -> Result<Self> {
         let target = opts.target.resolve(meta)?;
-        Ok(Self {
-            context: meta.context,
-            obs_dim: meta.obs_dim,
-            action_dim: meta.action_dim,
-            obs: VecDeque::with_capacity(meta.context),
-            prev_action: VecDeque::with_capacity(meta.context),
-            rtg: VecDeque::with_capacity(meta.context),
-            target_return: target,
-            current_rtg: target,
-            last_action: vec![0.0; meta.action_dim],
+        Ok(Self::from_spec(
+            ContextSpec::of(meta),
+            target,
+            opts.selection,
+            opts.seed,
+        ))
+    }
+
+    /// A context for `spec` whose first token carries `target_return`.
+    pub fn from_spec(
+        spec: ContextSpec,
+        target_return: f32,
+        selection: ActionSelection,
+        seed: u64,
+    ) -> Self {
+        Self {
+            spec,
+            obs: VecDeque::with_capacity(spec.context),
+            before: VecDeque::with_capacity(spec.context),
+            rtg: VecDeque::with_capacity(spec.context),
+            target_return,
+            current_rtg: target_return,
+            last_action: None,
             steps: 0,
-            selection: opts.selection,
-            rng: Rng::new(opts.seed),
-        })
+            selection,
+            rng: Rng::new(seed),
+        }
+    }
+
+    pub fn spec(&self) -> ContextSpec {
+        self.spec
     }
 
     /// Subtracts the reward received for the last action from the return-to-go.
@@ -126,52 +172,81 @@ impl Episode {
         self.obs.is_empty()
     }
 
-    /// The context's tokens, oldest first: (obs, previous action, RTG) each.
-    pub fn tokens(&self) -> impl Iterator<Item = (&[f32], &[f32], f32)> {
-        self.obs
-            .iter()
-            .zip(&self.prev_action)
-            .zip(&self.rtg)
-            .map(|((o, a), r)| (o.as_slice(), a.as_slice(), *r))
+    /// The last action taken (zeros before the first).
+    pub fn last_action(&self) -> Vec<f32> {
+        self.last_action
+            .clone()
+            .unwrap_or_else(|| vec![0.0; self.spec.action_dim])
     }
 
-    /// The action the next token will carry as its previous action.
-    pub fn last_action(&self) -> &[f32] {
-        &self.last_action
+    /// Adds the token for a new step's `obs` (dropping the oldest past K). [`Policy::act`] does
+    /// this itself; call it directly only to drive a context by hand (with
+    /// [`Self::record_action`] after each step).
+    pub fn push(&mut self, obs: &[f32]) {
+        let _ = self.push_keeping_dropped(obs);
     }
 
-    /// Adds the token for `obs` (dropping the oldest past K).
-    fn push(&mut self, obs: &[f32]) {
-        if self.obs.len() == self.context {
-            self.obs.pop_front();
-            self.prev_action.pop_front();
-            self.rtg.pop_front();
-        }
+    fn push_keeping_dropped(&mut self, obs: &[f32]) -> Option<Dropped> {
+        let dropped = if self.obs.len() == self.spec.context {
+            Some((
+                self.obs.pop_front().expect("full"),
+                self.before.pop_front().expect("full"),
+                self.rtg.pop_front().expect("full"),
+            ))
+        } else {
+            None
+        };
         self.obs.push_back(obs.to_vec());
-        self.prev_action.push_back(self.last_action.clone());
+        self.before.push_back(self.last_action.clone());
         self.rtg.push_back(self.current_rtg);
+        dropped
     }
 
-    /// Undoes [`Episode::push`] after a failed forward pass.
-    fn unpush(&mut self, dropped: Option<(Vec<f32>, Vec<f32>, f32)>) {
+    /// Undoes [`Self::push_keeping_dropped`] after a failed forward pass.
+    fn unpush(&mut self, dropped: Option<Dropped>) {
         self.obs.pop_back();
-        self.prev_action.pop_back();
+        self.before.pop_back();
         self.rtg.pop_back();
         if let Some((o, a, r)) = dropped {
             self.obs.push_front(o);
-            self.prev_action.push_front(a);
+            self.before.push_front(a);
             self.rtg.push_front(r);
         }
     }
 
-    fn oldest(&self) -> Option<(Vec<f32>, Vec<f32>, f32)> {
-        (self.obs.len() == self.context).then(|| {
-            (
-                self.obs[0].clone(),
-                self.prev_action[0].clone(),
-                self.rtg[0],
-            )
-        })
+    /// Records the action taken at the newest token's step: the next token's previous action.
+    pub fn record_action(&mut self, action: &[f32]) {
+        self.last_action = Some(action.to_vec());
+        self.steps += 1;
+    }
+
+    /// Writes the context's tokens into row `row` of `input` (positions `0..len`, oldest first,
+    /// marked valid); positions past `len` are left as they are (padding).
+    pub fn write_input(&self, input: &mut ForwardInput, row: usize) {
+        let (s, a, seq) = (self.spec.obs_dim, self.spec.action_dim, input.seq);
+        debug_assert!(self.len() <= seq);
+        for (j, ((obs, before), &rtg)) in
+            self.obs.iter().zip(&self.before).zip(&self.rtg).enumerate()
+        {
+            let p = row * seq + j;
+            write_token(
+                &mut input.obs[p * s..(p + 1) * s],
+                &mut input.prev_action[p * a..(p + 1) * a],
+                &mut input.rtg[p],
+                obs,
+                self.spec.prev_action.previous_action(j, before.as_deref()),
+                rtg,
+            );
+            input.pad_mask[p] = false;
+        }
+    }
+
+    /// The model input of this context alone: one row of `len` tokens.
+    pub fn model_input(&self) -> ForwardInput {
+        let mut input =
+            ForwardInput::padded(1, self.len(), self.spec.obs_dim, self.spec.action_dim);
+        self.write_input(&mut input, 0);
+        input
     }
 }
 
@@ -201,18 +276,22 @@ pub fn check_obs(meta: &PolicyMeta, obs: &[f32]) -> Result<()> {
 
 impl Policy {
     /// A fresh episode context for this policy.
-    pub fn episode(&self, opts: EpisodeOptions) -> Result<Episode> {
-        Episode::new(self.meta(), opts)
+    pub fn episode(&self, opts: EpisodeOptions) -> Result<EpisodeContext> {
+        EpisodeContext::new(self.meta(), opts)
     }
 
     /// One step of one episode: adds `obs` to its context and returns the action (in [−1, 1]).
-    pub fn act(&self, episode: &mut Episode, obs: &[f32]) -> Result<Vec<f32>> {
+    pub fn act(&self, episode: &mut EpisodeContext, obs: &[f32]) -> Result<Vec<f32>> {
         let mut actions = self.act_batch(std::slice::from_mut(episode), &[obs])?;
         Ok(actions.pop().expect("one action"))
     }
 
     /// One step of many episodes in one forward pass (windows right-padded to the longest).
-    pub fn act_batch(&self, episodes: &mut [Episode], obs: &[&[f32]]) -> Result<Vec<Vec<f32>>> {
+    pub fn act_batch(
+        &self,
+        episodes: &mut [EpisodeContext],
+        obs: &[&[f32]],
+    ) -> Result<Vec<Vec<f32>>> {
         let meta = self.meta();
         ensure!(
             episodes.len() == obs.len(),
@@ -223,9 +302,7 @@ impl Policy {
         ensure!(!episodes.is_empty(), "no episodes to step");
         for (i, (ep, o)) in episodes.iter().zip(obs).enumerate() {
             ensure!(
-                ep.obs_dim == meta.obs_dim
-                    && ep.action_dim == meta.action_dim
-                    && ep.context == meta.context,
+                ep.spec == ContextSpec::of(meta),
                 "episode {i} was made for another policy"
             );
             check_obs(meta, o).map_err(|e| {
@@ -236,63 +313,69 @@ impl Policy {
                 }
             })?;
         }
-        let dropped: Vec<_> = episodes.iter().map(Episode::oldest).collect();
-        for (ep, o) in episodes.iter_mut().zip(obs) {
-            ep.push(o);
-        }
-        let result = self.forward_contexts(episodes);
-        let outputs = match result {
-            Ok(o) => o,
+        let dropped: Vec<Option<Dropped>> = episodes
+            .iter_mut()
+            .zip(obs)
+            .map(|(ep, o)| ep.push_keeping_dropped(o))
+            .collect();
+        match self.next_actions(episodes) {
+            Ok(actions) => {
+                for (ep, action) in episodes.iter_mut().zip(&actions) {
+                    ep.record_action(action);
+                }
+                Ok(actions)
+            }
             Err(e) => {
                 for (ep, d) in episodes.iter_mut().zip(dropped) {
                     ep.unpush(d);
                 }
-                return Err(e);
+                Err(e)
             }
-        };
-        let seq = self.window_len(episodes);
-        let mut actions = Vec::with_capacity(episodes.len());
-        for (b, ep) in episodes.iter_mut().enumerate() {
-            let position = b * seq + ep.len() - 1;
-            let action = select(meta, &outputs, position, ep.selection, &mut ep.rng)?;
-            ep.last_action.clone_from(&action);
-            ep.steps += 1;
-            actions.push(action);
         }
-        Ok(actions)
+    }
+
+    /// The next action of each context as it stands (its newest token is the current step), in
+    /// one forward pass, adding and recording nothing: what [`Self::act_batch`] does between
+    /// adding the observations and recording the actions. For contexts driven by hand with
+    /// [`EpisodeContext::push`] and [`EpisodeContext::record_action`], e.g. along recorded demos.
+    pub fn next_actions(&self, episodes: &mut [EpisodeContext]) -> Result<Vec<Vec<f32>>> {
+        let meta = self.meta();
+        ensure!(!episodes.is_empty(), "no episodes to step");
+        for (i, ep) in episodes.iter().enumerate() {
+            ensure!(
+                ep.spec == ContextSpec::of(meta),
+                "episode {i} was made for another policy"
+            );
+            ensure!(!ep.is_empty(), "episode {i} has no observation yet");
+        }
+        let outputs = self.forward_contexts(episodes)?;
+        let seq = self.window_len(episodes);
+        episodes
+            .iter_mut()
+            .enumerate()
+            .map(|(b, ep)| {
+                let position = b * seq + ep.len() - 1;
+                select(meta, &outputs, position, ep.selection, &mut ep.rng)
+            })
+            .collect()
     }
 
     /// The tokens every window of an `act_batch` is padded to: K with fixed-shape plans (one
     /// plan serves every step), else the longest context.
-    fn window_len(&self, episodes: &[Episode]) -> usize {
+    fn window_len(&self, episodes: &[EpisodeContext]) -> usize {
         if self.options().fixed_plans {
             self.meta().context
         } else {
-            episodes.iter().map(Episode::len).max().unwrap_or(1)
+            episodes.iter().map(EpisodeContext::len).max().unwrap_or(1)
         }
     }
 
-    fn forward_contexts(&self, episodes: &[Episode]) -> Result<Outputs> {
+    fn forward_contexts(&self, episodes: &[EpisodeContext]) -> Result<Outputs> {
         let meta = self.meta();
-        let (s, a) = (meta.obs_dim, meta.action_dim);
-        let batch = episodes.len();
         let seq = self.window_len(episodes);
-        let mut input = ForwardInput {
-            batch,
-            seq,
-            obs: vec![0.0; batch * seq * s],
-            prev_action: vec![0.0; batch * seq * a],
-            rtg: vec![0.0; batch * seq],
-            pad_mask: vec![true; batch * seq],
-        };
+        let mut input = ForwardInput::padded(episodes.len(), seq, meta.obs_dim, meta.action_dim);
         for (b, ep) in episodes.iter().enumerate() {
-            for (t, (o, pa, r)) in ep.tokens().enumerate() {
-                let p = b * seq + t;
-                input.obs[p * s..(p + 1) * s].copy_from_slice(o);
-                input.prev_action[p * a..(p + 1) * a].copy_from_slice(pa);
-                input.rtg[p] = r;
-                input.pad_mask[p] = false;
-            }
+            ep.write_input(&mut input, b);
         }
         self.forward(&input)
     }

@@ -5,20 +5,24 @@
 //! length; with [`PolicyOptions::fixed_plans`] (the default) it also keeps a plan with both
 //! fixed, one per batch size it runs, and pads `act` windows to K so that one plan serves every
 //! step. [`PolicyOptions::threads`] lets a batch run in parts on that many threads (a single
-//! window on tract's multithreaded matrix products). An [`Episode`] keeps the last K
-//! observations, previous actions and returns-to-go;
+//! window on tract's multithreaded matrix products). An [`EpisodeContext`] keeps the last K
+//! observations, previous actions and returns-to-go and builds the model's input with the
+//! dataset's own token functions, under the previous-action rule the policy was trained with;
 //! [`Policy::act`] adds an observation and returns an action (sampled from the head with the
-//! episode's seed, or its mode; tanh applied), [`Episode::observe_reward`] decrements the RTG,
+//! episode's seed, or its mode; tanh applied), [`EpisodeContext::observe_reward`] decrements the RTG,
 //! and [`Policy::act_batch`] steps many episodes in one forward pass.
 //!
-//! This crate is what a deployment builds: it depends on tract and serde only — no libtorch,
-//! HDF5 or Python. It does not train, export, or talk to a simulator.
+//! This crate is what a deployment builds: it depends on tract, serde and the shared contract
+//! crate `dtpipe-core` only — no libtorch, HDF5 or Python. It does not train, export, or talk to a simulator.
 
 pub mod episode;
 pub mod meta;
 pub mod policy;
 pub mod rng;
 
-pub use episode::{ActionSelection, Episode, EpisodeOptions, TargetReturn, check_obs};
+pub use dtpipe_core::PrevActionRule;
+pub use episode::{
+    ActionSelection, ContextSpec, EpisodeContext, EpisodeOptions, TargetReturn, check_obs,
+};
 pub use meta::{HeadKind, ObsKey, PolicyMeta};
 pub use policy::{ForwardInput, MAX_FIXED_PLANS, Output, Outputs, Policy, PolicyOptions};

@@ -25,6 +25,20 @@ pub struct ForwardInput {
     pub pad_mask: Vec<bool>,
 }
 
+impl ForwardInput {
+    /// `batch` rows of `seq` padded positions (zeros, `pad_mask` true) to fill.
+    pub fn padded(batch: usize, seq: usize, obs_dim: usize, action_dim: usize) -> Self {
+        Self {
+            batch,
+            seq,
+            obs: vec![0.0; batch * seq * obs_dim],
+            prev_action: vec![0.0; batch * seq * action_dim],
+            rtg: vec![0.0; batch * seq],
+            pad_mask: vec![true; batch * seq],
+        }
+    }
+}
+
 /// One named output tensor.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Output {
@@ -123,7 +137,7 @@ impl Policy {
         let proto: pb::ModelProto = onnx
             .proto_model_for_read(&mut &bytes[..])
             .map_err(|e| anyhow::anyhow!("not an ONNX model: {e}"))?;
-        let meta = PolicyMeta::from_proto(&proto)?;
+        let meta = crate::meta::read_meta(&proto)?;
         let model = onnx
             .model_for_proto_model(&proto)
             .and_then(|m| m.into_typed())
@@ -246,7 +260,7 @@ impl Policy {
         let plan = self.plan_for(b, l)?;
         let result = multithread::multithread_tract_scope(executor.clone(), || plan.run(tensors))
             .map_err(|e| anyhow::anyhow!("tract failed to run the policy: {e:?}"))?;
-        let names = self.meta.head.outputs();
+        let names = self.meta.head.output_names();
         if result.len() != names.len() {
             bail!(
                 "the plan returned {} outputs, expected {}",

@@ -6,14 +6,39 @@
 mod common;
 
 use dtpipe_runtime::{
-    ActionSelection, Episode, EpisodeOptions, HeadKind, MAX_FIXED_PLANS, Policy, PolicyOptions,
-    TargetReturn,
+    ActionSelection, EpisodeContext, EpisodeOptions, ForwardInput, HeadKind, MAX_FIXED_PLANS,
+    Policy, PolicyOptions, PrevActionRule, TargetReturn,
 };
 use prost::Message;
 
 fn obs(t: usize) -> Vec<f32> {
     let x = t as f32 * 0.3;
     vec![x.sin(), x.cos(), 0.5 * x.sin() * x.cos(), t as f32 / 10.0]
+}
+
+/// The context's tokens, oldest first, as its model input lays them out: (obs, previous action,
+/// RTG) each.
+fn tokens(ep: &EpisodeContext) -> Vec<(Vec<f32>, Vec<f32>, f32)> {
+    let ForwardInput {
+        seq,
+        obs,
+        prev_action,
+        rtg,
+        pad_mask,
+        ..
+    } = ep.model_input();
+    assert_eq!(seq, ep.len());
+    assert!(pad_mask.iter().all(|p| !p));
+    let (s, a) = (obs.len() / seq.max(1), prev_action.len() / seq.max(1));
+    (0..seq)
+        .map(|j| {
+            (
+                obs[j * s..(j + 1) * s].to_vec(),
+                prev_action[j * a..(j + 1) * a].to_vec(),
+                rtg[j],
+            )
+        })
+        .collect()
 }
 
 fn policy(head: &str, k: usize) -> Policy {
@@ -45,32 +70,40 @@ fn loads_with_its_metadata_from_a_file() {
 #[test]
 fn the_context_starts_with_a_zero_action_and_keeps_the_last_k_tokens() {
     let k = 3;
-    let p = policy("gmm", k);
-    let mut ep = p.episode(sample(0)).unwrap();
-    assert!(ep.is_empty());
-    let first = p.act(&mut ep, &obs(0)).unwrap();
-    assert_eq!(ep.len(), 1);
-    let (o, a, r) = ep.tokens().next().unwrap();
-    assert_eq!(o, obs(0).as_slice());
-    assert_eq!(a, &[0.0, 0.0]);
-    assert_eq!(r, 950.0); // p95 of 0, 10, …, 1000
-    assert_eq!(ep.last_action(), first.as_slice());
+    for rule in [PrevActionRule::Episode, PrevActionRule::Window] {
+        let p = Policy::from_bytes(&common::bytes_with_rule(k, rule)).unwrap();
+        assert_eq!(p.meta().prev_action, rule);
+        let mut ep = p.episode(sample(0)).unwrap();
+        assert!(ep.is_empty());
+        let first = p.act(&mut ep, &obs(0)).unwrap();
+        assert_eq!(ep.len(), 1);
+        let (o, a, r) = tokens(&ep).remove(0);
+        assert_eq!(o, obs(0));
+        assert_eq!(a, [0.0, 0.0]);
+        assert_eq!(r, 950.0); // p95 of 0, 10, …, 1000
+        assert_eq!(ep.last_action(), first);
 
-    let mut actions = vec![first];
-    for t in 1..7 {
-        actions.push(p.act(&mut ep, &obs(t)).unwrap());
-        assert_eq!(ep.len(), (t + 1).min(k));
-    }
-    assert_eq!(ep.steps(), 7);
-    // After K steps the window holds steps 4, 5, 6, each with the action taken before it.
-    let tokens: Vec<_> = ep.tokens().collect();
-    for (i, (o, a, _)) in tokens.iter().enumerate() {
-        let t = 7 - k + i;
-        assert_eq!(*o, obs(t).as_slice(), "token {i}");
-        assert_eq!(*a, actions[t - 1].as_slice(), "token {i}");
-    }
-    for a in actions.iter().flatten() {
-        assert!((-1.0..=1.0).contains(a), "action {a} outside [-1, 1]");
+        let mut actions = vec![first];
+        for t in 1..7 {
+            actions.push(p.act(&mut ep, &obs(t)).unwrap());
+            assert_eq!(ep.len(), (t + 1).min(k));
+        }
+        assert_eq!(ep.steps(), 7);
+        // After K steps the window holds steps 4, 5, 6, each with the action taken before it,
+        // except the oldest under the `window` rule, whose previous action is zero.
+        for (i, (o, a, _)) in tokens(&ep).iter().enumerate() {
+            let t = 7 - k + i;
+            assert_eq!(*o, obs(t), "{rule} token {i}");
+            let expected = if i == 0 && rule == PrevActionRule::Window {
+                vec![0.0; 2]
+            } else {
+                actions[t - 1].clone()
+            };
+            assert_eq!(*a, expected, "{rule} token {i}");
+        }
+        for a in actions.iter().flatten() {
+            assert!((-1.0..=1.0).contains(a), "action {a} outside [-1, 1]");
+        }
     }
 }
 
@@ -86,7 +119,7 @@ fn rewards_decrement_the_return_to_go() {
     assert_eq!(ep.rtg(), 550.0);
     p.act(&mut ep, &obs(2)).unwrap();
     ep.observe_reward(1.5).unwrap();
-    let rtgs: Vec<f32> = ep.tokens().map(|(_, _, r)| r).collect();
+    let rtgs: Vec<f32> = tokens(&ep).into_iter().map(|(_, _, r)| r).collect();
     assert_eq!(rtgs, vec![950.0, 950.0, 550.0]);
     assert_eq!(ep.rtg(), 548.5);
     assert!(ep.observe_reward(f32::NAN).is_err());
@@ -153,7 +186,7 @@ fn seeded_sampling_is_reproducible_and_the_mode_ignores_the_seed() {
 fn a_batch_step_equals_stepping_each_episode_alone() {
     let p = policy("gmm", 4);
     // Episodes at different points (0, 2 and 6 steps in), so the batch pads their windows.
-    let prepare = |seed: u64, steps: usize| -> Episode {
+    let prepare = |seed: u64, steps: usize| -> EpisodeContext {
         let mut ep = p.episode(sample(seed)).unwrap();
         for t in 0..steps {
             p.act(&mut ep, &obs(t + seed as usize)).unwrap();
@@ -178,7 +211,7 @@ fn a_batch_step_equals_stepping_each_episode_alone() {
             }
         }
     }
-    let lens: Vec<usize> = batch.iter().map(Episode::len).collect();
+    let lens: Vec<usize> = batch.iter().map(EpisodeContext::len).collect();
     assert_eq!(lens, vec![3, 4, 4]);
 }
 
@@ -188,10 +221,7 @@ fn bad_observations_are_refused_and_leave_the_episode_as_it_was() {
     let mut ep = p.episode(sample(0)).unwrap();
     p.act(&mut ep, &obs(0)).unwrap();
     p.act(&mut ep, &obs(1)).unwrap();
-    let before: Vec<(Vec<f32>, Vec<f32>, f32)> = ep
-        .tokens()
-        .map(|(o, a, r)| (o.to_vec(), a.to_vec(), r))
-        .collect();
+    let before = tokens(&ep);
 
     let e = p.act(&mut ep, &[0.0; 3]).unwrap_err().to_string();
     assert!(
@@ -209,11 +239,7 @@ fn bad_observations_are_refused_and_leave_the_episode_as_it_was() {
     let e = p.act(&mut ep, &bad).unwrap_err().to_string();
     assert!(e.contains("robot0_eef_pos[1]"), "{e}");
 
-    let after: Vec<(Vec<f32>, Vec<f32>, f32)> = ep
-        .tokens()
-        .map(|(o, a, r)| (o.to_vec(), a.to_vec(), r))
-        .collect();
-    assert_eq!(before, after);
+    assert_eq!(before, tokens(&ep));
     assert_eq!(ep.steps(), 2);
 
     // In a batch, the message says which episode.
@@ -319,7 +345,7 @@ fn fixed_shape_plans_threads_and_the_symbolic_plan_agree() {
     // Episodes that start together and one that starts later, so the windows are short, full
     // and mixed; the fixed-shape policies pad every window to K.
     let run = |p: &Policy| -> Vec<Vec<f32>> {
-        let mut eps: Vec<Episode> = (0..3).map(|i| p.episode(sample(i)).unwrap()).collect();
+        let mut eps: Vec<EpisodeContext> = (0..3).map(|i| p.episode(sample(i)).unwrap()).collect();
         let mut actions = Vec::new();
         for t in 0..7 {
             let n = if t < 2 { 2 } else { 3 };
@@ -419,7 +445,7 @@ fn a_batch_cut_into_uneven_parts_gives_the_whole_batch_rows() {
 fn fixed_shape_plans_stop_at_the_cap_and_zero_threads_are_refused() {
     let p = policy("deterministic", 2);
     for batch in 1..=MAX_FIXED_PLANS + 2 {
-        let mut eps: Vec<Episode> = (0..batch)
+        let mut eps: Vec<EpisodeContext> = (0..batch)
             .map(|i| p.episode(sample(i as u64)).unwrap())
             .collect();
         let observations: Vec<Vec<f32>> = (0..batch).map(obs).collect();

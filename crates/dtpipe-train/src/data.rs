@@ -17,10 +17,10 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
+use dtpipe_dataset::Manifest;
 use dtpipe_dataset::read::{
     WindowRows, read_episode_returns, read_window_keys, read_windows_row_group, row_group_rows,
 };
-use dtpipe_dataset::{Manifest, VALID_MASK};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -77,11 +77,8 @@ pub fn derive_seed(parts: &[u64]) -> u64 {
     z
 }
 
-const SEED_VALID_SPLIT: u64 = 1;
 const SEED_EPOCH_ORDER: u64 = 2;
 const SEED_CHUNK_ORDER: u64 = 3;
-/// Share of episodes held out when no demo carries robomimic's `valid` mask.
-pub const FALLBACK_VALID_FRACTION: f64 = 0.1;
 
 fn source_of_steps_shard(path: &str) -> Option<&str> {
     path.split('/')
@@ -107,15 +104,10 @@ fn episode_returns(dir: &Path, manifest: &Manifest) -> Result<BTreeMap<EpisodeId
 }
 
 impl DataPlan {
-    /// Scans the `windows/k=K` shards' keys (not their tokens) and decides the split: episodes
-    /// whose demos carry the `valid` mask are held out; without any, a seeded 10% of episodes.
-    pub fn new(
-        dir: &Path,
-        manifest: &Manifest,
-        k: usize,
-        seed: u64,
-        filter: EpisodeFilter,
-    ) -> Result<Self> {
+    /// Scans the `windows/k=K` shards' keys (not their tokens) and applies the manifest's split:
+    /// its held-out episodes validate, the rest train (all of them, or the best few for
+    /// filtered BC).
+    pub fn new(dir: &Path, manifest: &Manifest, k: usize, filter: EpisodeFilter) -> Result<Self> {
         let Some(table) = manifest.windows(k) else {
             let have: Vec<String> = manifest.windows.iter().map(|w| w.k.to_string()).collect();
             bail!(
@@ -166,42 +158,28 @@ impl DataPlan {
             }
         }
 
-        // The split, per episode.
+        // The split is the manifest's, decided at preprocess; it is never recomputed here.
+        let held_out = manifest.held_out();
         let mut episodes: BTreeSet<EpisodeId> = BTreeSet::new();
-        let mut marked_valid: BTreeSet<EpisodeId> = BTreeSet::new();
         for k in &keys {
             for i in 0..k.episode.len() {
-                let id = (k.source[i].clone(), k.episode[i].clone());
-                if k.filter_keys[i].iter().any(|f| f == VALID_MASK) {
-                    marked_valid.insert(id.clone());
-                }
-                episodes.insert(id);
+                episodes.insert((k.source[i].clone(), k.episode[i].clone()));
             }
         }
-        let (valid, split_rule) = if !marked_valid.is_empty() {
-            (
-                marked_valid,
-                format!("episodes whose filter_keys contain `{VALID_MASK}`"),
-            )
-        } else {
-            let mut all: Vec<EpisodeId> = episodes.iter().cloned().collect();
-            all.shuffle(&mut ChaCha8Rng::seed_from_u64(derive_seed(&[
-                seed,
-                SEED_VALID_SPLIT,
-            ])));
-            let n = if all.len() < 2 {
-                0
-            } else {
-                ((all.len() as f64 * FALLBACK_VALID_FRACTION).round() as usize).max(1)
-            };
-            (
-                all.into_iter().take(n).collect(),
-                format!(
-                    "no `{VALID_MASK}` mask: a {:.0}% sample of episodes drawn with the run's seed",
-                    FALLBACK_VALID_FRACTION * 100.0
-                ),
-            )
-        };
+        let valid: BTreeSet<EpisodeId> = held_out
+            .iter()
+            .map(|e| (e.source.clone(), e.episode.clone()))
+            .collect();
+        if let Some(missing) = valid.iter().find(|id| !episodes.contains(*id)) {
+            bail!(
+                "{}: the manifest holds out episode {}/{}, which has no windows for context {k} \
+                 (dataset inconsistent; rerun `dtpipe preprocess`)",
+                dir.display(),
+                missing.0,
+                missing.1
+            );
+        }
+        let split_rule = manifest.split.description.clone();
 
         let returns = episode_returns(dir, manifest)?;
         let mut train_ids: Vec<&EpisodeId> =

@@ -8,7 +8,6 @@
 //! This is the only crate that links libtorch. It does not read HDF5, run simulators or export
 //! ONNX graphs; the runtime that deploys a trained policy does not depend on it.
 
-pub mod config;
 pub mod data;
 pub mod model;
 pub mod optim;
@@ -16,7 +15,10 @@ pub mod plot;
 pub mod run;
 pub mod trainer;
 
-pub use config::{HeadKind, Method, ModelConfig, Normalization, Preset, Schedule, TrainConfig};
+/// The plain config types live in the shared contract crate; re-exported for the trainer's users.
+pub use dtpipe_core::config::{
+    self as config, HeadKind, Method, ModelConfig, Normalization, Preset, Schedule, TrainConfig,
+};
 pub use model::{DecisionTransformer, HeadOutput};
 pub use run::RunConfig;
 pub use trainer::{ModelOverrides, TrainOptions, TrainReport, build_model, load_run_model, train};

@@ -1,116 +1,24 @@
-//! The run directory: what a training run leaves behind, readable without dtpipe.
-//!
-//! ```text
-//! <run>/config.json                    RunConfig: rebuilds the model; names the data it came from
-//! <run>/checkpoints/last.safetensors   weights + AdamW moments + trainer state, every N steps
-//! <run>/checkpoints/best.safetensors   the same, at the best validation loss so far
-//! <run>/metrics.jsonl                  one JSON object per logged step
-//! <run>/loss.png                       training and validation loss
-//! ```
+//! The run directory's tch side: checkpoints (weights, AdamW moments, trainer state) and the
+//! metrics log. The layout, the file names and `config.json` ([`RunConfig`]) are the shared
+//! contract in `dtpipe_core::run`, which the export reads without libtorch.
 //!
 //! Every file is written under a temporary name and renamed, so a crash leaves the previous
 //! version, never half of a new one.
 
 use std::collections::HashMap;
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result, bail};
-use dtpipe_core::RewardSpec;
-use dtpipe_dataset::manifest::ObsKey;
+pub use dtpipe_core::run::{
+    CHECKPOINT_DIR, CONFIG_FILE, DataInfo, METRICS_FILE, MODEL_PREFIX, PLOT_FILE, RUN_FORMAT,
+    RUN_FORMAT_VERSION, RunConfig, STEP_TENSOR, checkpoint_path,
+};
+use dtpipe_core::{replace_atomically, write_atomic};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor, nn};
 
-use crate::config::{Method, ModelConfig, Normalization, TrainConfig};
 use crate::optim::AdamW;
-
-pub const RUN_FORMAT: &str = "dtpipe-run";
-pub const RUN_FORMAT_VERSION: u32 = 1;
-pub const CONFIG_FILE: &str = "config.json";
-pub const METRICS_FILE: &str = "metrics.jsonl";
-pub const PLOT_FILE: &str = "loss.png";
-pub const CHECKPOINT_DIR: &str = "checkpoints";
-/// Prefix of the model's weights inside a checkpoint (the optimizer's are `adamw.*`).
-pub const MODEL_PREFIX: &str = "model.";
-
-/// Where the training data came from, so a run can be traced and re-checked.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct DataInfo {
-    /// The dataset directory as given.
-    pub dir: String,
-    /// sha256 of its `manifest.json`.
-    pub manifest_sha256: String,
-    pub obs_keys: Vec<ObsKey>,
-    pub obs_dim: usize,
-    pub action_dim: usize,
-    pub token_dim: usize,
-    pub context: usize,
-    pub train_windows: u64,
-    pub valid_windows: u64,
-    pub train_episodes: usize,
-    pub valid_episodes: usize,
-    pub split_rule: String,
-    /// filtered-bc: the lowest episode return kept.
-    pub filter_threshold: Option<f32>,
-    pub reward: RewardSpec,
-    /// Each source's robomimic `env_args`, by source tag, in the dataset's input order (the
-    /// first is the env an evaluation uses by default).
-    pub env_args: serde_json::Map<String, serde_json::Value>,
-}
-
-/// `config.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RunConfig {
-    pub format: String,
-    pub format_version: u32,
-    pub dtpipe_version: String,
-    pub method: Method,
-    pub model: ModelConfig,
-    pub normalization: Normalization,
-    pub train: TrainConfig,
-    pub data: DataInfo,
-    /// p0, p1, ..., p100 of the returns of the episodes trained on: evaluation's target RTG
-    /// (p95 by default) comes from here.
-    pub target_returns: Vec<f32>,
-    pub device: String,
-    pub threads: usize,
-}
-
-impl RunConfig {
-    pub fn load(run: &Path) -> Result<Self> {
-        let path = run.join(CONFIG_FILE);
-        let text = std::fs::read_to_string(&path)
-            .with_context(|| format!("cannot read {}", path.display()))?;
-        let config: RunConfig = serde_json::from_str(&text)
-            .with_context(|| format!("{} is not a dtpipe run config", path.display()))?;
-        if config.format != RUN_FORMAT || config.format_version != RUN_FORMAT_VERSION {
-            bail!(
-                "{}: format {} v{} is not {RUN_FORMAT} v{RUN_FORMAT_VERSION}",
-                path.display(),
-                config.format,
-                config.format_version
-            );
-        }
-        Ok(config)
-    }
-
-    pub fn save(&self, run: &Path) -> Result<()> {
-        let text = serde_json::to_string_pretty(self)?;
-        write_atomic(&run.join(CONFIG_FILE), text.as_bytes())
-    }
-}
-
-/// `path`'s temporary sibling, hidden and tagged with the process id.
-pub fn partial_path(path: &Path) -> PathBuf {
-    let name = path.file_name().unwrap_or_default().to_string_lossy();
-    path.with_file_name(format!(".{name}.partial-{}", std::process::id()))
-}
-
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = partial_path(path);
-    std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot rename to {}", path.display()))
-}
 
 /// Trainer progress saved with the weights.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -118,11 +26,6 @@ pub struct TrainerState {
     /// Optimizer updates done.
     pub step: u64,
     pub best_val_loss: f64,
-}
-
-pub fn checkpoint_path(run: &Path, which: &str) -> PathBuf {
-    run.join(CHECKPOINT_DIR)
-        .join(format!("{which}.safetensors"))
 }
 
 /// The model's variables in name order.
@@ -149,18 +52,15 @@ pub fn save_checkpoint(
             .into_iter()
             .map(|(n, t)| (n, t.to_device(tch::Device::Cpu))),
     );
-    named.push((
-        "trainer.step".into(),
-        Tensor::from_slice(&[state.step as i64]),
-    ));
+    named.push((STEP_TENSOR.into(), Tensor::from_slice(&[state.step as i64])));
     named.push((
         "trainer.best_val_loss".into(),
         Tensor::from_slice(&[state.best_val_loss]),
     ));
-    let tmp = partial_path(path);
-    Tensor::write_safetensors(&named, &tmp)
-        .with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot rename to {}", path.display()))
+    replace_atomically(path, |tmp| {
+        Tensor::write_safetensors(&named, tmp)
+            .with_context(|| format!("cannot write {}", tmp.display()))
+    })
 }
 
 /// Reads a checkpoint's tensors by name.
@@ -203,7 +103,7 @@ pub fn load_trainer_state(tensors: &HashMap<String, Tensor>, path: &Path) -> Res
             .with_context(|| format!("{}: no `{key}` (not a training checkpoint)", path.display()))
     };
     Ok(TrainerState {
-        step: u64::try_from(get("trainer.step")?.int64_value(&[0]))?,
+        step: u64::try_from(get(STEP_TENSOR)?.int64_value(&[0]))?,
         best_val_loss: get("trainer.best_val_loss")?
             .to_kind(Kind::Double)
             .double_value(&[0]),

@@ -11,9 +11,6 @@ use dtpipe_dataset::{MANIFEST_FILE, Manifest, sha256_file};
 use indicatif::{ProgressBar, ProgressStyle};
 use tch::{Device, Kind, Tensor, nn};
 
-use crate::config::{
-    HeadKind, Method, ModelConfig, Normalization, Preset, TrainConfig, input_mask,
-};
 use crate::data::{Batch, DataPlan, EpisodeFilter, Loader, derive_seed, load_valid};
 use crate::model::DecisionTransformer;
 use crate::optim::AdamW;
@@ -22,6 +19,9 @@ use crate::run::{
     CHECKPOINT_DIR, CONFIG_FILE, DataInfo, MetricsLog, MetricsRow, PLOT_FILE, RUN_FORMAT,
     RUN_FORMAT_VERSION, RunConfig, TrainerState, checkpoint_path, load_model_weights,
     load_trainer_state, read_checkpoint, read_metrics, save_checkpoint,
+};
+use dtpipe_core::config::{
+    HeadKind, Method, ModelConfig, Normalization, Preset, TrainConfig, input_mask,
 };
 
 /// Floor on the per-dimension std used for normalization (constant dims, e.g. a fixed gripper).
@@ -81,7 +81,8 @@ fn device_name(device: Device) -> String {
     }
 }
 
-/// The model's normalization from the manifest's training-split statistics.
+/// The model's normalization from the manifest's training-split statistics (for every method:
+/// filtered BC normalizes with the whole training split's, not only its kept episodes').
 pub fn normalization_from(manifest: &Manifest, config: &ModelConfig) -> Normalization {
     let s = &manifest.stats;
     let mean: Vec<f32> = s
@@ -217,6 +218,7 @@ fn fresh_config(
             action_dim: manifest.action_dim,
             token_dim: manifest.token_dim,
             context,
+            prev_action: manifest.prev_action,
             train_windows: plan.train_rows,
             valid_windows: plan.valid_rows,
             train_episodes: plan.train_episodes,
@@ -257,10 +259,7 @@ pub fn load_run_model(
     device: Device,
 ) -> Result<(RunConfig, nn::VarStore, DecisionTransformer)> {
     let config = RunConfig::load(run)?;
-    let path = match checkpoint {
-        "last" | "best" => checkpoint_path(run, checkpoint),
-        other => PathBuf::from(other),
-    };
+    let path = checkpoint_path(run, checkpoint);
     let (mut vs, model) = build_model(&config, device)?;
     let tensors = read_checkpoint(&path)?;
     load_model_weights(&mut vs, &tensors, &path)?;
@@ -336,7 +335,6 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
             &opts.data,
             &manifest,
             config.model.context,
-            config.train.seed,
             episode_filter(config.method, &config.train),
         )?;
         (config, Some(last), plan)
@@ -364,7 +362,6 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
             &opts.data,
             &manifest,
             context,
-            opts.train.seed,
             episode_filter(opts.method, &opts.train),
         )?;
         let mut config = fresh_config(opts, &manifest, &plan, manifest_sha.clone())?;
@@ -415,6 +412,12 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
         plan.valid_episodes,
         plan.split_rule
     );
+    if let Some(threshold) = plan.filter_threshold {
+        tracing::info!(
+            "filtered-bc: trains on the episodes with return ≥ {threshold}; its normalization \
+             uses the statistics of the whole training split (manifest), as the other methods do"
+        );
+    }
 
     let loader = Loader::start(
         plan.clone(),

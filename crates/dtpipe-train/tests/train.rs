@@ -172,6 +172,40 @@ fn an_interrupted_run_checkpoints_and_resumes() {
     assert_eq!(train(&resumed).unwrap().step, 4);
 }
 
+/// The share of K = 1 training rows whose previous action is non-zero, over a few batches.
+fn prev_action_nonzero_share(data: &Path) -> f64 {
+    use dtpipe_train::data::{DataPlan, EpisodeFilter, Loader};
+    let m = dtpipe_dataset::Manifest::load(data).unwrap();
+    let plan = DataPlan::new(data, &m, 1, EpisodeFilter::All).unwrap();
+    let loader = Loader::start(std::sync::Arc::new(plan), 32, 128, 2, 0, 0).unwrap();
+    let (s, a) = (common::OBS_DIM, common::ACTION_DIM);
+    let (mut nonzero, mut rows) = (0, 0);
+    for _ in 0..6 {
+        let batch = loader.next_batch().unwrap();
+        for token in batch.tokens.chunks(m.token_dim) {
+            nonzero += usize::from(token[s..s + a].iter().any(|&x| x != 0.0));
+            rows += 1;
+        }
+    }
+    nonzero as f64 / rows as f64
+}
+
+/// bc-action and rcbc (K = 1) are meant to see the previous action: under the `episode` rule
+/// every step but an episode's first carries it; under `window` none does.
+#[test]
+fn k1_batches_carry_the_previous_action_only_under_the_episode_rule() {
+    use dtpipe_core::PrevActionRule;
+    let episodes: Vec<_> = (0..8)
+        .map(|i| common::episode("ph", i, 20, true, i == 7))
+        .collect();
+    let tmp = tempfile::tempdir().unwrap();
+    let episode = common::build_with_rule(tmp.path(), &episodes, &[1], PrevActionRule::Episode);
+    assert!(prev_action_nonzero_share(&episode) > 0.9);
+    let tmp = tempfile::tempdir().unwrap();
+    let window = common::build_with_rule(tmp.path(), &episodes, &[1], PrevActionRule::Window);
+    assert_eq!(prev_action_nonzero_share(&window), 0.0);
+}
+
 #[test]
 fn every_baseline_trains() {
     let tmp = tempfile::tempdir().unwrap();

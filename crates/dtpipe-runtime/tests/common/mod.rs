@@ -5,7 +5,11 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-use dtpipe_export::run::{Checkpoint, RunConfig, Weight};
+use dtpipe_core::run::{DataInfo, ObsKey, RUN_FORMAT, RUN_FORMAT_VERSION, RunConfig};
+use dtpipe_core::{
+    HeadKind, Method, ModelConfig, Normalization, Preset, PrevActionRule, RewardSpec, TrainConfig,
+};
+use dtpipe_export::checkpoint::{Checkpoint, Weight};
 use dtpipe_export::{ExportOptions, build_model};
 use dtpipe_runtime::rng::Rng;
 use prost::Message;
@@ -85,46 +89,92 @@ pub fn config(head: &str, context: usize) -> RunConfig {
 }
 
 pub fn config_sized(sizes: &Sizes, head: &str, context: usize) -> RunConfig {
+    config_with_rule(sizes, head, context, PrevActionRule::Episode)
+}
+
+/// A run config of `sizes` with `head` (`gmm`, `gaussian`, `deterministic`), K = `context`
+/// and windows under the token rule `prev_action`: the trainer's defaults elsewhere, a
+/// normalization that shifts and scales the RTG, and p_i = 10 · i as target returns.
+pub fn config_with_rule(
+    sizes: &Sizes,
+    head: &str,
+    context: usize,
+    prev_action: PrevActionRule,
+) -> RunConfig {
     let (obs_dim, action_dim) = (sizes.obs_dim(), sizes.action_dim);
-    let td = obs_dim + action_dim + 1;
-    let mut std = vec![1.0f32; td];
-    std[td - 1] = 300.0;
-    let mut mean = vec![0.0f32; td];
-    mean[td - 1] = 400.0;
+    let head = HeadKind::parse(head).expect("a head name");
+    let mut model = ModelConfig::new(Preset::Tiny, obs_dim, action_dim, context, head);
+    (
+        model.d_model,
+        model.d_ff,
+        model.layers,
+        model.heads,
+        model.modes,
+    ) = (
+        sizes.d_model,
+        sizes.d_ff,
+        sizes.layers,
+        sizes.heads,
+        sizes.modes,
+    );
+    let mut normalization = Normalization::identity(&model);
+    let td = model.token_dim;
+    normalization.std[td - 1] = 300.0;
+    normalization.mean[td - 1] = 400.0;
     let mut offset = 0;
-    let obs_keys: Vec<serde_json::Value> = sizes
+    let obs_keys: Vec<ObsKey> = sizes
         .obs_keys
         .iter()
         .map(|&(name, dim)| {
             offset += dim;
-            serde_json::json!({"name": name, "dim": dim, "offset": offset - dim})
+            ObsKey {
+                name: name.into(),
+                dim,
+                offset: offset - dim,
+            }
         })
         .collect();
-    serde_json::from_value(serde_json::json!({
-        "format": "dtpipe-run",
-        "format_version": 1,
-        "dtpipe_version": "0.1.0",
-        "method": "dt",
-        "model": {
-            "obs_dim": obs_dim, "action_dim": action_dim, "token_dim": td, "context": context,
-            "d_model": sizes.d_model, "d_ff": sizes.d_ff, "layers": sizes.layers,
-            "heads": sizes.heads, "head": head, "modes": sizes.modes,
-            "log_std_min": -5.0, "log_std_max": 2.0,
-            "use_prev_action": true, "use_rtg": true
+    let mut env_args = serde_json::Map::new();
+    env_args.insert(
+        "ph".into(),
+        serde_json::json!({"env_name": "Toy", "type": 1, "env_kwargs": {}}),
+    );
+    RunConfig {
+        format: RUN_FORMAT.into(),
+        format_version: RUN_FORMAT_VERSION,
+        dtpipe_version: "0.1.0".into(),
+        method: Method::Dt,
+        normalization,
+        train: TrainConfig {
+            steps: 100,
+            batch: 8,
+            lr: 1e-3,
+            warmup_steps: 10,
+            ..TrainConfig::default()
         },
-        "normalization": {"mean": mean, "std": std, "input_mask": vec![1.0f32; td]},
-        "train": {"steps": 100, "batch": 8, "seed": 0, "lr": 1e-3, "warmup_steps": 10,
-                  "schedule": "constant"},
-        "data": {
-            "manifest_sha256": "ab".repeat(32),
-            "obs_keys": obs_keys,
-            "reward": {"kind": "semi-sparse", "success_signal": "rewards",
-                       "bonus_horizon": 500, "bonus_mode": "replace"},
-            "env_args": {"ph": {"env_name": "Toy", "type": 1, "env_kwargs": {}}}
+        data: DataInfo {
+            dir: "toy".into(),
+            manifest_sha256: "ab".repeat(32),
+            obs_keys,
+            obs_dim,
+            action_dim,
+            token_dim: td,
+            context,
+            prev_action,
+            train_windows: 100,
+            valid_windows: 10,
+            train_episodes: 10,
+            valid_episodes: 1,
+            split_rule: "toy".into(),
+            filter_threshold: None,
+            reward: RewardSpec::default(),
+            env_args,
         },
-        "target_returns": target_returns()
-    }))
-    .expect("test config")
+        model,
+        target_returns: target_returns(),
+        device: "cpu".into(),
+        threads: 1,
+    }
 }
 
 fn random(rng: &mut Rng, shape: &[usize], scale: f64) -> Weight {
@@ -139,10 +189,10 @@ fn random(rng: &mut Rng, shape: &[usize], scale: f64) -> Weight {
 pub fn checkpoint(config: &RunConfig, seed: u64) -> Checkpoint {
     let m = &config.model;
     let (td, d, ff, k) = (m.token_dim, m.d_model, m.d_ff, m.context);
-    let head_out = match m.head.as_str() {
-        "gmm" => m.modes * (2 * m.action_dim + 1),
-        "gaussian" => 2 * m.action_dim,
-        _ => m.action_dim,
+    let head_out = match m.head {
+        HeadKind::Gmm => m.modes * (2 * m.action_dim + 1),
+        HeadKind::Gaussian => 2 * m.action_dim,
+        HeadKind::Deterministic => m.action_dim,
     };
     let mut rng = Rng::new(seed);
     let mut t = HashMap::new();
@@ -212,4 +262,12 @@ pub fn model_sized(sizes: &Sizes, head: &str, context: usize) -> pb::ModelProto 
 
 pub fn bytes(head: &str, context: usize) -> Vec<u8> {
     model(head, context).encode_to_vec()
+}
+
+/// A toy GMM policy of K = `context` under the token rule `prev_action`.
+pub fn bytes_with_rule(context: usize, prev_action: PrevActionRule) -> Vec<u8> {
+    let c = config_with_rule(&Sizes::toy(), "gmm", context, prev_action);
+    build_model(&c, &checkpoint(&c, 1), &ExportOptions::default())
+        .expect("export")
+        .encode_to_vec()
 }

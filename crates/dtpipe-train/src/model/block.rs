@@ -4,7 +4,7 @@ use tch::nn::Module;
 use tch::{Tensor, nn};
 
 use super::CausalSelfAttention;
-use crate::config::ModelConfig;
+use dtpipe_core::config::ModelConfig;
 
 #[derive(Debug)]
 pub struct Block {

@@ -7,7 +7,7 @@
 use tch::nn::Module;
 use tch::{Kind, Tensor, nn};
 
-use crate::config::{HeadKind, ModelConfig};
+use dtpipe_core::config::{HeadKind, ModelConfig};
 
 /// Targets are clamped to this before atanh.
 pub const ACTION_CLAMP: f64 = 0.999;

@@ -3,7 +3,7 @@
 
 use tch::{Tensor, nn};
 
-use crate::config::Normalization;
+use dtpipe_core::config::Normalization;
 
 #[derive(Debug)]
 pub struct TokenNormalizer {

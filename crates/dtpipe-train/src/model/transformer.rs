@@ -5,7 +5,7 @@ use tch::nn::Module;
 use tch::{Tensor, nn};
 
 use super::{Block, HeadOutput, PolicyHead, TokenEmbedding, TokenNormalizer, attention_bias};
-use crate::config::{ModelConfig, Normalization};
+use dtpipe_core::config::{ModelConfig, Normalization};
 
 #[derive(Debug)]
 pub struct DecisionTransformer {

@@ -3,8 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
-use dtpipe_core::{Episode, RewardSpec};
-use dtpipe_dataset::{BuildConfig, InputSource, build_dataset};
+use dtpipe_core::{Episode, PrevActionRule, RewardSpec};
+use dtpipe_dataset::{BuildConfig, DEFAULT_VALID_FRACTION, InputSource, build_dataset};
 
 pub const OBS_DIM: usize = 3;
 pub const ACTION_DIM: usize = 2;
@@ -54,6 +54,16 @@ pub fn dataset(dir: &Path, n: usize, len: usize, contexts: &[usize], with_valid:
 }
 
 pub fn build(dir: &Path, episodes: &[Episode], contexts: &[usize]) -> PathBuf {
+    build_with_rule(dir, episodes, contexts, PrevActionRule::Episode)
+}
+
+/// [`build`] with windows under the token rule `prev_action`.
+pub fn build_with_rule(
+    dir: &Path,
+    episodes: &[Episode],
+    contexts: &[usize],
+    prev_action: PrevActionRule,
+) -> PathBuf {
     let out = dir.join("data");
     std::fs::create_dir_all(&out).unwrap();
     let input = InputSource {
@@ -73,6 +83,8 @@ pub fn build(dir: &Path, episodes: &[Episode], contexts: &[usize]) -> PathBuf {
         reward: RewardSpec::default(),
         shard_rows: 64,
         seed: 0,
+        prev_action,
+        valid_fraction: DEFAULT_VALID_FRACTION,
     };
     build_dataset(&out, vec![input], episodes, &config, &|_| {}).expect("toy dataset");
     out

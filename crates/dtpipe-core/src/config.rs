@@ -1,8 +1,12 @@
-//! Plain configuration structs: what a model is, how it is trained, and the run's record of both.
-//! Everything here is serde, so `config.json` of a run rebuilds the model without the data.
+//! Plain configuration structs: what a model is and how it is trained. Everything here is serde,
+//! so a run's `config.json` (see [`crate::run`]) rebuilds the model without the data; the
+//! trainer, the export and the runtime read these same types.
 
-use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
+
+use crate::error::{ContractError, bail};
+
+type Result<T> = std::result::Result<T, ContractError>;
 
 /// The policy's output distribution.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -17,12 +21,38 @@ pub enum HeadKind {
 }
 
 impl HeadKind {
+    pub const ALL: [HeadKind; 3] = [HeadKind::Gmm, HeadKind::Gaussian, HeadKind::Deterministic];
+
     pub fn name(self) -> &'static str {
         match self {
             HeadKind::Gmm => "gmm",
             HeadKind::Gaussian => "gaussian",
             HeadKind::Deterministic => "deterministic",
         }
+    }
+
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|h| h.name() == name)
+    }
+
+    /// The exported graph's outputs, in order: each name and its dims after `[batch, seq]`, for
+    /// a policy with `modes` components M and `action_dim` A.
+    pub fn outputs(self, modes: usize, action_dim: usize) -> Vec<(&'static str, Vec<usize>)> {
+        let (m, a) = (modes, action_dim);
+        match self {
+            HeadKind::Gmm => vec![
+                ("means", vec![m, a]),
+                ("log_stds", vec![m, a]),
+                ("logits", vec![m]),
+            ],
+            HeadKind::Gaussian => vec![("mean", vec![a]), ("log_std", vec![a])],
+            HeadKind::Deterministic => vec![("action", vec![a])],
+        }
+    }
+
+    /// The output names only.
+    pub fn output_names(self) -> Vec<&'static str> {
+        self.outputs(1, 1).into_iter().map(|(n, _)| n).collect()
     }
 }
 
@@ -44,6 +74,18 @@ pub enum Method {
 }
 
 impl Method {
+    pub const ALL: [Method; 5] = [
+        Method::Dt,
+        Method::Bc,
+        Method::BcAction,
+        Method::FilteredBc,
+        Method::Rcbc,
+    ];
+
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.name() == name)
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Method::Dt => "dt",
