@@ -19,12 +19,7 @@ const KEYS: [&str; 4] = [
 ];
 
 fn preprocess(inputs: &[&Path], out: &Path, extra: &[&str]) -> Manifest {
-    let mut args = vec!["preprocess", "--output", s(out)];
-    for i in inputs {
-        args.extend(["--input", s(i)]);
-    }
-    args.extend(extra);
-    dtpipe_ok(&args);
+    common::preprocess(inputs, out, extra);
     Manifest::load(out).unwrap()
 }
 
@@ -159,10 +154,11 @@ fn windows_match_the_steps_they_come_from() {
                         &all_steps.obs[row * s_dim..(row + 1) * s_dim]
                     );
                     let prev = &token[s_dim..s_dim + a_dim];
-                    if jj == 0 {
+                    // The default token rule (`episode`): zero only at the episode's first step.
+                    if start + jj == 0 {
                         assert!(
                             prev.iter().all(|&x| x == 0.0),
-                            "first token's previous action is zero"
+                            "an episode's first previous action is zero"
                         );
                     } else {
                         assert_eq!(prev, &all_steps.action[(row - 1) * a_dim..row * a_dim]);
@@ -267,6 +263,93 @@ fn manifest_records_stats_returns_and_checksums() {
     );
     let env_args = &m.inputs[0].env_args;
     assert_eq!(env_args["env_name"], "SyntheticLift");
+}
+
+/// (source, episode) of every episode, and of those in the `valid` mask, from the steps table.
+fn episodes_and_masked(dir: &Path, m: &Manifest) -> (Vec<(String, String)>, Vec<(String, String)>) {
+    let (mut all, mut masked) = (Vec::new(), Vec::new());
+    for shard in &m.steps.shards {
+        let source = shard.path.split('/').nth(1).unwrap();
+        let source = source.trim_start_matches("source=").to_owned();
+        let r = read_steps(&dir.join(&shard.path)).unwrap();
+        for i in (0..r.t.len()).filter(|&i| r.t[i] == 0) {
+            let id = (source.clone(), r.episode[i].clone());
+            if r.filter_keys[i].iter().any(|k| k == "valid") {
+                masked.push(id.clone());
+            }
+            all.push(id);
+        }
+    }
+    all.sort();
+    masked.sort();
+    (all, masked)
+}
+
+#[test]
+fn the_split_is_decided_once_and_listed_in_the_manifest() {
+    let tmp = tempfile::tempdir().unwrap();
+    let [ph, mh, mg] = lift_all(tmp.path());
+    let held_out = |m: &Manifest| -> Vec<(String, String)> {
+        m.split
+            .held_out
+            .iter()
+            .map(|e| (e.source.clone(), e.episode.clone()))
+            .collect()
+    };
+    // robomimic's `valid` mask, when the demos carry it.
+    let out = tmp.path().join("mask");
+    let m = preprocess(&[&ph, &mh, &mg], &out, &["--context", "1"]);
+    let (all, masked) = episodes_and_masked(&out, &m);
+    assert_eq!(m.split.rule, dtpipe_dataset::SplitRule::Mask);
+    assert!(!masked.is_empty());
+    assert_eq!(held_out(&m), masked);
+    assert_eq!(m.split.train_episodes + m.split.valid_episodes, all.len());
+
+    // Without it (only the `train` demos are read): a seeded share of each source, recorded.
+    let fraction = |name: &str, seed: &str| {
+        let out = tmp.path().join(name);
+        let extra = [
+            "--context",
+            "1",
+            "--filter-key",
+            "train",
+            "--valid-fraction",
+            "0.25",
+            "--seed",
+            seed,
+        ];
+        let m = preprocess(&[&ph, &mh, &mg], &out, &extra);
+        (out, m)
+    };
+    let (out, m) = fraction("fraction", "0");
+    let (all, masked) = episodes_and_masked(&out, &m);
+    assert!(masked.is_empty());
+    assert_eq!(m.split.rule, dtpipe_dataset::SplitRule::Fraction);
+    assert_eq!(m.split.valid_fraction, Some(0.25));
+    for source in ["ph", "mh", "mg"] {
+        let n = all.iter().filter(|e| e.0 == source).count();
+        let held = held_out(&m).iter().filter(|e| e.0 == source).count();
+        assert_eq!(held, (n as f64 * 0.25).round() as usize, "{source}");
+    }
+    // Statistics and returns are over the training episodes only.
+    assert_eq!(
+        m.returns.overall.episodes,
+        all.len() - m.split.valid_episodes
+    );
+    // The same seed draws the same episodes; another seed others.
+    assert_eq!(held_out(&fraction("again", "0").1), held_out(&m));
+    assert_ne!(held_out(&fraction("other", "1").1), held_out(&m));
+
+    let e = common::dtpipe_err(&[
+        "preprocess",
+        "--input",
+        s(&ph),
+        "--output",
+        common::s(&tmp.path().join("bad")),
+        "--valid-fraction",
+        "1.5",
+    ]);
+    assert!(e.contains("--valid-fraction 1.5 is not in [0, 1)"), "{e}");
 }
 
 #[test]

@@ -8,7 +8,7 @@ mod common;
 use std::collections::HashMap;
 use std::path::Path;
 
-use common::{dtpipe_ok, lift_all, s};
+use common::{lift_all, preprocess};
 use dtpipe_core::{Episode, PrevActionRule, RewardSpec};
 use dtpipe_dataset::read::{StepRows, WindowRows, read_steps, read_windows};
 use dtpipe_dataset::{BuildConfig, InputSource, Manifest, build_dataset};
@@ -157,21 +157,8 @@ fn runtime_contexts_rebuild_the_preprocessed_windows_of_robomimic_files() {
     let tmp = tempfile::tempdir().unwrap();
     let [ph, mh, mg] = lift_all(tmp.path());
     check_both_rules(|dir, rule| {
-        dtpipe_ok(&[
-            "preprocess",
-            "--input",
-            s(&ph),
-            "--input",
-            s(&mh),
-            "--input",
-            s(&mg),
-            "--output",
-            s(dir),
-            "--context",
-            "1,3,20",
-            "--prev-action",
-            rule.name(),
-        ]);
+        let extra = ["--context", "1,3,20", "--prev-action", rule.name()];
+        preprocess(&[&ph, &mh, &mg], dir, &extra);
     });
 }
 

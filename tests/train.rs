@@ -7,24 +7,12 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{dtpipe_err, dtpipe_ok, interrupt, lift_all, s};
+use common::{dtpipe_err, dtpipe_ok, interrupt, lift_all, preprocess, s};
 
 fn dataset(dir: &Path) -> std::path::PathBuf {
     let [ph, mh, mg] = lift_all(dir);
     let data = dir.join("data");
-    dtpipe_ok(&[
-        "preprocess",
-        "--input",
-        s(&ph),
-        "--input",
-        s(&mh),
-        "--input",
-        s(&mg),
-        "--output",
-        s(&data),
-        "--context",
-        "1,3",
-    ]);
+    preprocess(&[&ph, &mh, &mg], &data, &["--context", "1,3"]);
     data
 }
 

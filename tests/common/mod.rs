@@ -56,6 +56,16 @@ pub fn lift_all(dir: &Path) -> [PathBuf; 3] {
     ]
 }
 
+/// `dtpipe preprocess` of `inputs` into `out` with `extra` flags; returns stdout.
+pub fn preprocess(inputs: &[&Path], out: &Path, extra: &[&str]) -> String {
+    let mut args = vec!["preprocess", "--output", s(out)];
+    for i in inputs {
+        args.extend(["--input", s(i)]);
+    }
+    args.extend(extra);
+    dtpipe_ok(&args)
+}
+
 pub fn s(p: &Path) -> &str {
     p.to_str().expect("utf-8 path")
 }

@@ -179,7 +179,8 @@ impl Agent for PolicyAgent<'_> {
         self.episodes[slot]
             .as_mut()
             .with_context(|| format!("no episode in slot {slot}"))?
-            .observe_reward(reward)
+            .observe_reward(reward)?;
+        Ok(())
     }
 
     fn rtg(&self, slot: usize) -> Option<f32> {

@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::sync::Once;
 
-use anyhow::{Context, Result, anyhow, ensure};
+use anyhow::{Result, anyhow, ensure};
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 
@@ -59,10 +59,9 @@ pub fn plot_sweep(report: &Report, path: &Path, title: &str) -> Result<()> {
         .map(|(_, r)| r.mean_return)
         .fold(0.0f64, f64::min);
 
-    let name = path.file_name().unwrap_or_default().to_string_lossy();
-    let tmp = path.with_file_name(format!(".partial-{}-{name}", std::process::id()));
-    {
-        let root = BitMapBackend::new(&tmp, (1200, 520)).into_drawing_area();
+    // Drawn under a temporary name that keeps the extension (the encoder picks the format by it).
+    dtpipe_core::replace_atomically(path, |tmp| -> Result<()> {
+        let root = BitMapBackend::new(tmp, (1200, 520)).into_drawing_area();
         root.fill(&WHITE).map_err(e)?;
         let root = root.titled(title, ("sans-serif", 22)).map_err(e)?;
         let (left, right) = root.split_horizontally(600);
@@ -147,6 +146,6 @@ pub fn plot_sweep(report: &Report, path: &Path, title: &str) -> Result<()> {
             )
             .map_err(e)?;
         root.present().map_err(e)?;
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot rename to {}", path.display()))
+        Ok(())
+    })
 }

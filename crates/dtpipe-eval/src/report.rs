@@ -297,13 +297,7 @@ fn shortest(v: f32) -> f64 {
 
 /// Writes `bytes` to a temporary sibling of `path` and renames it into place.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let name = path.file_name().unwrap_or_default().to_string_lossy();
-    let tmp = path.with_file_name(format!(".partial-{}-{name}", std::process::id()));
-    std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| {
-        let _ = std::fs::remove_file(&tmp);
-        format!("cannot rename {} to {}", tmp.display(), path.display())
-    })
+    Ok(dtpipe_core::write_atomic(path, bytes)?)
 }
 
 #[cfg(test)]

@@ -41,7 +41,7 @@ impl TargetSpec {
 
     /// The return this target means for `meta`'s policy.
     pub fn resolve(self, meta: &PolicyMeta) -> Result<f32> {
-        self.to_runtime().resolve(meta)
+        Ok(self.to_runtime().resolve(meta)?)
     }
 }
 

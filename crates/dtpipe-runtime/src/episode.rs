@@ -8,9 +8,9 @@
 
 use std::collections::VecDeque;
 
-use anyhow::{Result, bail, ensure};
 use dtpipe_core::{PrevActionRule, write_token};
 
+use crate::error::{Result, RuntimeError, fail, require};
 use crate::meta::{HeadKind, PolicyMeta};
 use crate::policy::{ForwardInput, Outputs, Policy};
 use crate::rng::Rng;
@@ -35,11 +35,11 @@ impl TargetReturn {
     pub fn resolve(self, meta: &PolicyMeta) -> Result<f32> {
         match self {
             TargetReturn::Percentile(p) => {
-                ensure!(p <= 100, "percentile {p} is not in 0..=100");
+                require!(p <= 100, Usage, "percentile {p} is not in 0..=100");
                 Ok(meta.target_returns[p as usize])
             }
             TargetReturn::Fixed(v) => {
-                ensure!(v.is_finite(), "target return {v} is not finite");
+                require!(v.is_finite(), Usage, "target return {v} is not finite");
                 Ok(v)
             }
         }
@@ -144,7 +144,11 @@ impl EpisodeContext {
 
     /// Subtracts the reward received for the last action from the return-to-go.
     pub fn observe_reward(&mut self, reward: f32) -> Result<()> {
-        ensure!(reward.is_finite(), "reward {reward} is not finite");
+        require!(
+            reward.is_finite(),
+            Observation,
+            "reward {reward} is not finite"
+        );
         self.current_rtg -= reward;
         Ok(())
     }
@@ -258,7 +262,8 @@ pub fn check_obs(meta: &PolicyMeta, obs: &[f32]) -> Result<()> {
             .iter()
             .map(|k| format!("{} {}", k.name, k.dim))
             .collect();
-        bail!(
+        fail!(
+            Observation,
             "observation has {} values, the policy expects {} ({})",
             obs.len(),
             meta.obs_dim,
@@ -266,7 +271,8 @@ pub fn check_obs(meta: &PolicyMeta, obs: &[f32]) -> Result<()> {
         );
     }
     if let Some((i, v)) = obs.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-        bail!(
+        fail!(
+            Observation,
             "observation value {i} ({}) is {v}, not a finite number",
             meta.obs_dim_name(i)
         );
@@ -293,21 +299,26 @@ impl Policy {
         obs: &[&[f32]],
     ) -> Result<Vec<Vec<f32>>> {
         let meta = self.meta();
-        ensure!(
+        require!(
             episodes.len() == obs.len(),
+            Usage,
             "{} episodes but {} observations",
             episodes.len(),
             obs.len()
         );
-        ensure!(!episodes.is_empty(), "no episodes to step");
+        require!(!episodes.is_empty(), Usage, "no episodes to step");
         for (i, (ep, o)) in episodes.iter().zip(obs).enumerate() {
-            ensure!(
+            require!(
                 ep.spec == ContextSpec::of(meta),
+                Usage,
                 "episode {i} was made for another policy"
             );
             check_obs(meta, o).map_err(|e| {
                 if episodes.len() > 1 {
-                    e.context(format!("episode {i}"))
+                    RuntimeError::InEpisode {
+                        index: i,
+                        source: Box::new(e),
+                    }
                 } else {
                     e
                 }
@@ -340,13 +351,14 @@ impl Policy {
     /// [`EpisodeContext::push`] and [`EpisodeContext::record_action`], e.g. along recorded demos.
     pub fn next_actions(&self, episodes: &mut [EpisodeContext]) -> Result<Vec<Vec<f32>>> {
         let meta = self.meta();
-        ensure!(!episodes.is_empty(), "no episodes to step");
+        require!(!episodes.is_empty(), Usage, "no episodes to step");
         for (i, ep) in episodes.iter().enumerate() {
-            ensure!(
+            require!(
                 ep.spec == ContextSpec::of(meta),
+                Usage,
                 "episode {i} was made for another policy"
             );
-            ensure!(!ep.is_empty(), "episode {i} has no observation yet");
+            require!(!ep.is_empty(), Usage, "episode {i} has no observation yet");
         }
         let outputs = self.forward_contexts(episodes)?;
         let seq = self.window_len(episodes);
@@ -395,7 +407,7 @@ fn select(
         let v = out
             .data
             .get(p * width..(p + 1) * width)
-            .ok_or_else(|| anyhow::anyhow!("output `{name}` is too short"))?;
+            .ok_or_else(|| RuntimeError::Run(format!("output `{name}` is too short")))?;
         Ok(v.iter().map(|&x| f64::from(x)).collect())
     };
     let squash = |u: Vec<f64>| u.into_iter().map(|x| x.tanh() as f32).collect::<Vec<f32>>();
@@ -430,7 +442,7 @@ fn select(
         }
     };
     if let Some(bad) = action.iter().find(|v| !v.is_finite()) {
-        bail!("the policy produced a non-finite action value ({bad})");
+        fail!(Run, "the policy produced a non-finite action value ({bad})");
     }
     Ok(action)
 }

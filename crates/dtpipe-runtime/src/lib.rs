@@ -12,10 +12,14 @@
 //! episode's seed, or its mode; tanh applied), [`EpisodeContext::observe_reward`] decrements the RTG,
 //! and [`Policy::act_batch`] steps many episodes in one forward pass.
 //!
-//! This crate is what a deployment builds: it depends on tract, serde and the shared contract
+//! Errors are typed ([`RuntimeError`]: a bad file, a bad graph, a bad observation, a misuse, a
+//! failed run), each with a message that says what is wrong.
+//!
+//! This crate is what a deployment builds: it depends on tract, thiserror and the shared contract
 //! crate `dtpipe-core` only — no libtorch, HDF5 or Python. It does not train, export, or talk to a simulator.
 
 pub mod episode;
+pub mod error;
 pub mod meta;
 pub mod policy;
 pub mod rng;
@@ -24,5 +28,6 @@ pub use dtpipe_core::PrevActionRule;
 pub use episode::{
     ActionSelection, ContextSpec, EpisodeContext, EpisodeOptions, TargetReturn, check_obs,
 };
+pub use error::RuntimeError;
 pub use meta::{HeadKind, ObsKey, PolicyMeta};
 pub use policy::{ForwardInput, MAX_FIXED_PLANS, Output, Outputs, Policy, PolicyOptions};

@@ -3,12 +3,13 @@
 //! `dtpipe export-onnx` writes); this module checks the graph's inputs and outputs against it:
 //! names, element types and fixed dims.
 
-use anyhow::{Context, Result, bail, ensure};
 pub use dtpipe_core::policy::{INPUTS, POLICY_FORMAT, POLICY_FORMAT_VERSION};
 pub use dtpipe_core::{HeadKind, ObsKey, PolicyMeta};
 use tract_onnx::pb;
 use tract_onnx::pb::tensor_proto::DataType;
 use tract_onnx::pb::tensor_shape_proto::dimension::Value as DimValue;
+
+use crate::error::{Result, RuntimeError, fail, require};
 
 /// Reads the metadata of a decoded model and checks its graph against it; an ONNX file not
 /// written by `dtpipe export-onnx` (or by an older one) is refused here.
@@ -28,10 +29,11 @@ fn check_graph(meta: &PolicyMeta, model: &pb::ModelProto) -> Result<()> {
     let graph = model
         .graph
         .as_ref()
-        .context("the ONNX model has no graph")?;
+        .ok_or_else(|| RuntimeError::Graph("the ONNX model has no graph".into()))?;
     let names: Vec<&str> = graph.input.iter().map(|i| i.name.as_str()).collect();
-    ensure!(
+    require!(
         names == INPUTS,
+        Graph,
         "graph inputs are {names:?}, the policy contract says {INPUTS:?}"
     );
     for (info, (_, dims)) in graph.input.iter().zip(meta.inputs()) {
@@ -46,8 +48,9 @@ fn check_graph(meta: &PolicyMeta, model: &pb::ModelProto) -> Result<()> {
     let outputs: Vec<&str> = graph.output.iter().map(|o| o.name.as_str()).collect();
     let expected = meta.outputs();
     let expected_names: Vec<&str> = expected.iter().map(|(n, _)| *n).collect();
-    ensure!(
+    require!(
         outputs == expected_names,
+        Graph,
         "graph outputs are {outputs:?}, a {} head's are {expected_names:?}",
         meta.head.name()
     );
@@ -70,10 +73,11 @@ fn check_value(info: &pb::ValueInfoProto, dt: DataType, dims: &[Option<usize>]) 
     let Some(pb::type_proto::Value::TensorType(t)) =
         info.r#type.as_ref().and_then(|t| t.value.as_ref())
     else {
-        bail!("graph value `{}` is not a tensor", info.name);
+        fail!(Graph, "graph value `{}` is not a tensor", info.name);
     };
-    ensure!(
+    require!(
         t.elem_type == dt as i32,
+        Graph,
         "graph value `{}` has element type {}, the contract says {}",
         info.name,
         DataType::try_from(t.elem_type)
@@ -84,9 +88,10 @@ fn check_value(info: &pb::ValueInfoProto, dt: DataType, dims: &[Option<usize>]) 
     let shape = t
         .shape
         .as_ref()
-        .with_context(|| format!("graph value `{}` has no shape", info.name))?;
-    ensure!(
+        .ok_or_else(|| RuntimeError::Graph(format!("graph value `{}` has no shape", info.name)))?;
+    require!(
         shape.dim.len() == dims.len(),
+        Graph,
         "graph value `{}` has rank {}, the contract says {}",
         info.name,
         shape.dim.len(),
@@ -95,8 +100,9 @@ fn check_value(info: &pb::ValueInfoProto, dt: DataType, dims: &[Option<usize>]) 
     for (i, (got, want)) in shape.dim.iter().zip(dims).enumerate() {
         if let Some(n) = want {
             let ok = matches!(got.value, Some(DimValue::DimValue(v)) if v == *n as i64);
-            ensure!(
+            require!(
                 ok,
+                Graph,
                 "graph value `{}` dim {i} is {:?}, the metadata implies {n}",
                 info.name,
                 got.value

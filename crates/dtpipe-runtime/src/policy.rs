@@ -5,11 +5,11 @@ use std::collections::HashMap;
 use std::path::Path;
 use std::sync::Mutex;
 
-use anyhow::{Context, Result, bail, ensure};
 use tract_onnx::pb;
 use tract_onnx::prelude::multithread::{self, Executor};
 use tract_onnx::prelude::*;
 
+use crate::error::{Result, RuntimeError, fail, require};
 use crate::meta::PolicyMeta;
 
 /// The graph's inputs for a batch of windows, row-major: `obs` `[batch, seq, S]`, `prev_action`
@@ -56,7 +56,7 @@ impl Outputs {
         self.0
             .iter()
             .find(|o| o.name == name)
-            .with_context(|| format!("the policy has no output `{name}`"))
+            .ok_or_else(|| RuntimeError::Usage(format!("the policy has no output `{name}`")))
     }
 }
 
@@ -121,9 +121,11 @@ impl Policy {
 
     pub fn load_with(path: impl AsRef<Path>, opts: PolicyOptions) -> Result<Self> {
         let path = path.as_ref();
-        let bytes =
-            std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-        Self::from_bytes_with(&bytes, opts).with_context(|| format!("{}", path.display()))
+        let bytes = std::fs::read(path).map_err(|source| RuntimeError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_bytes_with(&bytes, opts).map_err(|e| e.in_file(path))
     }
 
     /// The same from the file's bytes.
@@ -132,17 +134,21 @@ impl Policy {
     }
 
     pub fn from_bytes_with(bytes: &[u8], opts: PolicyOptions) -> Result<Self> {
-        ensure!(opts.threads >= 1, "a policy needs at least one thread");
+        require!(
+            opts.threads >= 1,
+            Usage,
+            "a policy needs at least one thread"
+        );
         let onnx = tract_onnx::onnx();
         let proto: pb::ModelProto = onnx
             .proto_model_for_read(&mut &bytes[..])
-            .map_err(|e| anyhow::anyhow!("not an ONNX model: {e}"))?;
+            .map_err(|e| RuntimeError::NotAPolicy(format!("not an ONNX model: {e}")))?;
         let meta = crate::meta::read_meta(&proto)?;
         let model = onnx
             .model_for_proto_model(&proto)
             .and_then(|m| m.into_typed())
             .and_then(|m| m.into_decluttered())
-            .map_err(|e| anyhow::anyhow!("tract cannot load the graph: {e:?}"))?;
+            .map_err(|e| RuntimeError::Graph(format!("tract cannot load the graph: {e:?}")))?;
         let plan = optimize(model.clone())?;
         Ok(Self {
             meta,
@@ -175,10 +181,9 @@ impl Policy {
             (self.model.sym("batch"), TDim::Val(batch as i64)),
             (self.model.sym("seq"), TDim::Val(seq as i64)),
         ]);
-        let model = self
-            .model
-            .set_symbols(&values)
-            .map_err(|e| anyhow::anyhow!("tract cannot fix batch {batch} × seq {seq}: {e:?}"))?;
+        let model = self.model.set_symbols(&values).map_err(|e| {
+            RuntimeError::Graph(format!("tract cannot fix batch {batch} × seq {seq}: {e:?}"))
+        })?;
         let plan = optimize(model)?;
         fixed.insert(batch, plan.clone());
         Ok(plan)
@@ -216,7 +221,7 @@ impl Policy {
             let mut results = vec![self.run(first, &single)];
             results.extend(handles.into_iter().map(|h| {
                 h.join()
-                    .unwrap_or_else(|_| bail!("a policy thread panicked"))
+                    .unwrap_or_else(|_| Err(RuntimeError::Run("a policy thread panicked".into())))
             }));
             results
         });
@@ -227,17 +232,19 @@ impl Policy {
     fn check_input(&self, input: &ForwardInput) -> Result<()> {
         let (b, l) = (input.batch, input.seq);
         let (s, a) = (self.meta.obs_dim, self.meta.action_dim);
-        ensure!(b > 0 && l > 0, "empty batch ({b} × {l})");
-        ensure!(
+        require!(b > 0 && l > 0, Usage, "empty batch ({b} × {l})");
+        require!(
             l <= self.meta.context,
+            Usage,
             "{l} tokens per window, the policy's context is K = {}",
             self.meta.context
         );
-        ensure!(
+        require!(
             input.obs.len() == b * l * s
                 && input.prev_action.len() == b * l * a
                 && input.rtg.len() == b * l
                 && input.pad_mask.len() == b * l,
+            Usage,
             "inputs do not match batch {b} × seq {l} (obs {}, prev_action {}, rtg {}, pad_mask {})",
             input.obs.len(),
             input.prev_action.len(),
@@ -251,18 +258,29 @@ impl Policy {
     fn run(&self, input: &ForwardInput, executor: &Executor) -> Result<Outputs> {
         let (b, l) = (input.batch, input.seq);
         let (s, a) = (self.meta.obs_dim, self.meta.action_dim);
+        let tensor = |e: TractError| RuntimeError::Usage(format!("bad input shape: {e}"));
         let tensors: TVec<TValue> = tvec![
-            Tensor::from_shape(&[b, l, s], &input.obs)?.into(),
-            Tensor::from_shape(&[b, l, a], &input.prev_action)?.into(),
-            Tensor::from_shape(&[b, l, 1], &input.rtg)?.into(),
-            Tensor::from_shape(&[b, l], &input.pad_mask)?.into(),
+            Tensor::from_shape(&[b, l, s], &input.obs)
+                .map_err(tensor)?
+                .into(),
+            Tensor::from_shape(&[b, l, a], &input.prev_action)
+                .map_err(tensor)?
+                .into(),
+            Tensor::from_shape(&[b, l, 1], &input.rtg)
+                .map_err(tensor)?
+                .into(),
+            Tensor::from_shape(&[b, l], &input.pad_mask)
+                .map_err(tensor)?
+                .into(),
         ];
         let plan = self.plan_for(b, l)?;
-        let result = multithread::multithread_tract_scope(executor.clone(), || plan.run(tensors))
-            .map_err(|e| anyhow::anyhow!("tract failed to run the policy: {e:?}"))?;
+        let result =
+            multithread::multithread_tract_scope(executor.clone(), || plan.run(tensors))
+                .map_err(|e| RuntimeError::Run(format!("tract failed to run the policy: {e:?}")))?;
         let names = self.meta.head.output_names();
         if result.len() != names.len() {
-            bail!(
+            fail!(
+                Run,
                 "the plan returned {} outputs, expected {}",
                 result.len(),
                 names.len()
@@ -275,7 +293,7 @@ impl Policy {
                 let data = t
                     .try_as_plain_ram()
                     .and_then(|v| v.as_slice::<f32>().map(<[f32]>::to_vec))
-                    .map_err(|e| anyhow::anyhow!("output `{name}`: {e}"))?;
+                    .map_err(|e| RuntimeError::Run(format!("output `{name}`: {e}")))?;
                 Ok(Output {
                     name: (*name).to_owned(),
                     shape: t.shape().to_vec(),
@@ -325,7 +343,7 @@ fn optimize(model: TypedModel) -> Result<Plan> {
     model
         .into_optimized()
         .and_then(|m| m.into_runnable())
-        .map_err(|e| anyhow::anyhow!("tract cannot optimize the graph: {e:?}"))
+        .map_err(|e| RuntimeError::Graph(format!("tract cannot optimize the graph: {e:?}")))
 }
 
 #[cfg(feature = "multithread")]
@@ -339,8 +357,9 @@ fn executor(threads: usize) -> Result<Executor> {
 
 #[cfg(not(feature = "multithread"))]
 fn executor(threads: usize) -> Result<Executor> {
-    ensure!(
+    require!(
         threads == 1,
+        Usage,
         "{threads} threads asked, but dtpipe-runtime was built without its `multithread` feature"
     );
     Ok(Executor::SingleThread)

@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::sync::Once;
 
-use anyhow::{Context, Result, anyhow};
+use anyhow::{Result, anyhow};
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 
@@ -54,11 +54,9 @@ pub fn plot_losses(rows: &[MetricsRow], path: &Path, title: &str) -> Result<()> 
     y_min -= pad;
     y_max += pad;
 
-    // The image encoder picks the format from the extension, so the temporary name keeps it.
-    let name = path.file_name().unwrap_or_default().to_string_lossy();
-    let tmp = path.with_file_name(format!(".partial-{}-{name}", std::process::id()));
-    {
-        let root = BitMapBackend::new(&tmp, (900, 540)).into_drawing_area();
+    // Drawn under a temporary name that keeps the extension (the encoder picks the format by it).
+    dtpipe_core::replace_atomically(path, |tmp| -> Result<()> {
+        let root = BitMapBackend::new(tmp, (900, 540)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
         let mut chart = ChartBuilder::on(&root)
             .caption(title, ("sans-serif", 22))
@@ -92,6 +90,6 @@ pub fn plot_losses(rows: &[MetricsRow], path: &Path, title: &str) -> Result<()> 
             .draw()
             .map_err(|e| anyhow!("{e}"))?;
         root.present().map_err(|e| anyhow!("{e}"))?;
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot rename to {}", path.display()))
+        Ok(())
+    })
 }
