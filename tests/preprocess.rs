@@ -265,8 +265,11 @@ fn manifest_records_stats_returns_and_checksums() {
     assert_eq!(env_args["env_name"], "SyntheticLift");
 }
 
-/// (source, episode) of every episode, and of those in the `valid` mask, from the steps table.
-fn episodes_and_masked(dir: &Path, m: &Manifest) -> (Vec<(String, String)>, Vec<(String, String)>) {
+/// An episode: (source, demo name).
+type EpisodeId = (String, String);
+
+/// Every episode, and those in the `valid` mask, from the steps table.
+fn episodes_and_masked(dir: &Path, m: &Manifest) -> (Vec<EpisodeId>, Vec<EpisodeId>) {
     let (mut all, mut masked) = (Vec::new(), Vec::new());
     for shard in &m.steps.shards {
         let source = shard.path.split('/').nth(1).unwrap();
@@ -289,7 +292,7 @@ fn episodes_and_masked(dir: &Path, m: &Manifest) -> (Vec<(String, String)>, Vec<
 fn the_split_is_decided_once_and_listed_in_the_manifest() {
     let tmp = tempfile::tempdir().unwrap();
     let [ph, mh, mg] = lift_all(tmp.path());
-    let held_out = |m: &Manifest| -> Vec<(String, String)> {
+    let held_out = |m: &Manifest| -> Vec<EpisodeId> {
         m.split
             .held_out
             .iter()

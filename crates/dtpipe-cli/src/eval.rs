@@ -149,7 +149,7 @@ pub fn run(args: Args) -> Result<()> {
         worker_timeout: Duration::from_secs_f64(args.timeout),
         max_retries: args.max_retries,
         policy_threads: args.policy_threads,
-        faults: Vec::new(),
+        faults: Default::default(),
     };
 
     let stop = Arc::new(AtomicBool::new(false));

@@ -569,11 +569,13 @@ impl Worker {
     }
 
     /// Test-only fault injection: the worker exits at once (code 3) without answering.
+    #[cfg(feature = "fault-injection")]
     pub fn crash(&mut self) -> Result<Value, WorkerError> {
         self.call("crash", json!({"op": "crash"}))
     }
 
     /// Test-only fault injection: the worker never answers.
+    #[cfg(feature = "fault-injection")]
     pub fn hang(&mut self) -> Result<Value, WorkerError> {
         self.call("hang", json!({"op": "hang"}))
     }

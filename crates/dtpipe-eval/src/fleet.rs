@@ -19,6 +19,7 @@ use dtpipe_envs::{EnvSetup, Info, MakeReply, Obs, StepReply, Worker, WorkerConfi
 
 /// A fault to inject, for tests of the recovery path: before step `step` (0-based) of job
 /// `job`'s first run, the worker is told to crash or hang.
+#[cfg(feature = "fault-injection")]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct InjectedFault {
     pub job: usize,
@@ -26,6 +27,7 @@ pub struct InjectedFault {
     pub kind: FaultKind,
 }
 
+#[cfg(feature = "fault-injection")]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum FaultKind {
     /// The worker exits without answering.
@@ -34,12 +36,27 @@ pub enum FaultKind {
     Hang,
 }
 
+/// The faults an evaluation injects: none, unless built with the `fault-injection` feature
+/// (tests of the recovery path) and made with [`FaultPlan::new`].
+#[derive(Debug, Clone, Default)]
+pub struct FaultPlan {
+    #[cfg(feature = "fault-injection")]
+    faults: Vec<InjectedFault>,
+}
+
+#[cfg(feature = "fault-injection")]
+impl FaultPlan {
+    pub fn new(faults: Vec<InjectedFault>) -> Self {
+        Self { faults }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct FleetConfig {
     pub workers: usize,
     pub worker: WorkerConfig,
     pub setup: EnvSetup,
-    pub faults: Vec<InjectedFault>,
+    pub faults: FaultPlan,
 }
 
 enum Request {
@@ -211,7 +228,8 @@ impl Drop for Fleet {
 struct SlotThread {
     index: usize,
     config: Arc<FleetConfig>,
-    faults: Arc<Mutex<Vec<InjectedFault>>>,
+    #[cfg_attr(not(feature = "fault-injection"), allow(dead_code))]
+    faults: Arc<Mutex<FaultPlan>>,
     restarts: Arc<AtomicUsize>,
     replies: Sender<Reply>,
 }
@@ -225,11 +243,25 @@ impl SlotThread {
         Ok((worker, reply))
     }
 
-    /// Takes the fault planned for this step of this job, if any (each fires once).
-    fn take_fault(&self, job: usize, step: usize) -> Option<FaultKind> {
-        let mut faults = self.faults.lock().unwrap_or_else(|e| e.into_inner());
-        let i = faults.iter().position(|f| f.job == job && f.step == step)?;
-        Some(faults.remove(i).kind)
+    /// Takes the fault planned for this step of this job, if any (each fires once), and makes
+    /// the worker crash or hang with it.
+    #[cfg(feature = "fault-injection")]
+    fn inject(&self, w: &mut Worker, job: usize, step: usize) -> Option<anyhow::Error> {
+        let mut plan = self.faults.lock().unwrap_or_else(|e| e.into_inner());
+        let i = plan
+            .faults
+            .iter()
+            .position(|f| f.job == job && f.step == step)?;
+        let injected = match plan.faults.remove(i).kind {
+            FaultKind::Crash => w.crash().err(),
+            FaultKind::Hang => w.hang().err(),
+        };
+        injected.map(|e| anyhow::Error::from(e).context("injected fault"))
+    }
+
+    #[cfg(not(feature = "fault-injection"))]
+    fn inject(&self, _: &mut Worker, _: usize, _: usize) -> Option<anyhow::Error> {
+        None
     }
 
     fn run(self, requests: Receiver<Request>, ready: Sender<(usize, Result<MakeReply>)>) {
@@ -276,20 +308,13 @@ impl SlotThread {
             let w = worker.as_mut().expect("a worker was just started");
             let outcome = match request {
                 Request::Reset { seed, .. } => reset(w, seed),
-                Request::Step { step, action, .. } => {
-                    let injected = match self.take_fault(job, step) {
-                        Some(FaultKind::Crash) => w.crash().err(),
-                        Some(FaultKind::Hang) => w.hang().err(),
-                        None => None,
-                    };
-                    match injected {
-                        Some(e) => Err(anyhow::Error::from(e).context("injected fault")),
-                        None => w
-                            .step(&action)
-                            .map(Event::Step)
-                            .map_err(anyhow::Error::from),
-                    }
-                }
+                Request::Step { step, action, .. } => match self.inject(w, job, step) {
+                    Some(e) => Err(e),
+                    None => w
+                        .step(&action)
+                        .map(Event::Step)
+                        .map_err(anyhow::Error::from),
+                },
             };
             let outcome = match outcome {
                 Ok(event) => Ok(event),

@@ -34,7 +34,9 @@ use serde_json::Value;
 
 pub use agent::{Agent, EpisodeStart, ObsLayout, PolicyAgent, ScriptedAgent};
 pub use evaluate::{EpisodeRow, EvalPlan, Outcome, Progress, eval_seed, evaluate};
-pub use fleet::{FaultKind, Fleet, FleetConfig, InjectedFault};
+#[cfg(feature = "fault-injection")]
+pub use fleet::{FaultKind, InjectedFault};
+pub use fleet::{FaultPlan, Fleet, FleetConfig};
 pub use plot::plot_sweep;
 pub use report::{AgentInfo, Report, ReportContext, TargetResult};
 pub use stats::wilson_interval;
@@ -71,8 +73,9 @@ pub struct EvalOptions {
     /// Threads of one policy step. The lockstep loop runs the policy while every worker waits
     /// for its action, so the cores the workers use are free then.
     pub policy_threads: usize,
-    /// Faults to inject (tests of the recovery path).
-    pub faults: Vec<InjectedFault>,
+    /// Faults to inject (tests of the recovery path; none without the `fault-injection`
+    /// feature).
+    pub faults: FaultPlan,
 }
 
 /// The task a robomimic `env_args` builds.

@@ -80,7 +80,7 @@ fn each_slot_steps_its_own_env_with_its_own_actions() {
         workers: 3,
         worker,
         setup: EnvSetup::Task("lift".into()),
-        faults: vec![],
+        faults: Default::default(),
     })
     .unwrap_or_else(|e| panic!("{e:#}"));
     let plan = EvalPlan {

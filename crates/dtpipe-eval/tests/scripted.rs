@@ -8,7 +8,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 use dtpipe_envs::controllers::Task;
-use dtpipe_eval::{AgentSpec, EvalOptions, FaultKind, InjectedFault, Report, eval_seed};
+use dtpipe_eval::{AgentSpec, EvalOptions, FaultKind, FaultPlan, InjectedFault, Report, eval_seed};
 
 /// Each evaluation starts simulator processes (~750 MB, seconds each): one test at a time.
 static SIM: Mutex<()> = Mutex::new(());
@@ -34,7 +34,7 @@ fn options(episodes: usize, faults: Vec<InjectedFault>) -> EvalOptions {
         worker_timeout: Duration::from_secs(8),
         max_retries: 2,
         policy_threads: 1,
-        faults,
+        faults: FaultPlan::new(faults),
     }
 }
 
