@@ -37,8 +37,8 @@ $dtpipe train --data "$out/lift-all" --out "$out/runs/bc" --method bc --preset s
   --steps 600 --warmup-steps 100 --eval-every 100 --overwrite
 
 say "export-onnx: each run's best checkpoint, verified against tch with tract"
-$dtpipe export-onnx --run "$out/runs/dt3" --output "$out/dt3.onnx"
-$dtpipe export-onnx --run "$out/runs/bc" --output "$out/bc.onnx"
+$dtpipe export-onnx --run "$out/runs/dt3" --output "$out/dt3.onnx" --overwrite
+$dtpipe export-onnx --run "$out/runs/bc" --output "$out/bc.onnx" --overwrite
 
 say "eval: 10 episodes each in robosuite Lift (horizon 200, 2 env workers, DT conditioned on p95)"
 $dtpipe eval --policy "$out/bc.onnx" --task lift --episodes 10 --workers 2 --report "$out/eval-bc.json" --overwrite

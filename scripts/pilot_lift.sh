@@ -40,7 +40,7 @@ for method in bc dt3; do
   [ -f "$work/runs/$method/checkpoints/best.safetensors" ] || "$dtpipe" train \
     --data "$work/lift-all" --out "$work/runs/$method" "${flags[@]}" --preset small \
     --steps "$steps" --batch 256 --warmup-steps 500 --eval-every 250 --seed 0 --overwrite
-  "$dtpipe" export-onnx --run "$work/runs/$method" --output "$work/$method.onnx"
+  "$dtpipe" export-onnx --run "$work/runs/$method" --output "$work/$method.onnx" --overwrite
 done
 
 for method in bc dt3; do

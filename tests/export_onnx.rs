@@ -129,19 +129,20 @@ fn an_exported_run_loads_in_the_runtime_and_acts() {
         .unwrap();
     assert_eq!(actions.len(), 2);
 
-    // A second export over the first, from the other checkpoint, replaces it.
+    // A second export over the first is refused without --overwrite, and with it, from the
+    // other checkpoint, replaces it.
     let before = std::fs::read(&output).unwrap();
-    let stdout = dtpipe_ok(&[
-        "export-onnx",
-        "--run",
-        s(&run),
-        "--checkpoint",
-        "last",
-        "--output",
-        s(&output),
-        "--opset",
-        "20",
-    ]);
+    let again = ["export-onnx", "--run", s(&run), "--checkpoint", "last"];
+    let e = dtpipe_err(&[&again[..], &["--output", s(&output)]].concat());
+    assert!(e.contains("already exists (pass --overwrite"), "{e}");
+    assert_eq!(std::fs::read(&output).unwrap(), before);
+    let stdout = dtpipe_ok(
+        &[
+            &again[..],
+            &["--output", s(&output), "--opset", "20", "--overwrite"],
+        ]
+        .concat(),
+    );
     assert!(stdout.contains("last.safetensors"), "{stdout}");
     assert_ne!(std::fs::read(&output).unwrap(), before);
     assert_eq!(Policy::load(&output).unwrap().meta().opset, 20);
@@ -223,6 +224,7 @@ fn bad_runs_and_checkpoints_are_refused_and_leave_no_file() {
         s(&missing_ckpt),
         "--output",
         s(&output),
+        "--overwrite",
     ]);
     assert_eq!(std::fs::read(&output).unwrap(), b"an older policy");
     assert_eq!(entries(&out_dir), vec!["policy.onnx"]);

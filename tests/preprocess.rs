@@ -450,6 +450,28 @@ fn overwrite_replaces_a_finished_dataset() {
         leftovers.is_empty(),
         "temporary directories left: {leftovers:?}"
     );
+
+    // A killed run's temporary output (its pid is no process: above Linux's pid_max) is removed
+    // by the next run and reported; one of a running process (this test's) is left alone.
+    let stale = tmp.path().join(".ds.partial-4194305");
+    let live = tmp
+        .path()
+        .join(format!(".ds.partial-{}", std::process::id()));
+    for dir in [&stale, &live] {
+        std::fs::create_dir(dir).unwrap();
+        std::fs::write(dir.join("part-00000.parquet"), b"half").unwrap();
+    }
+    let mut args = vec!["preprocess", "--input", s(&ph), "--output", s(&out)];
+    args.extend(["--context", "1", "--overwrite"]);
+    let run = common::dtpipe(&args);
+    assert!(run.status.success());
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        stderr.contains("removed 1 stale temporary output")
+            && stderr.contains(".ds.partial-4194305"),
+        "{stderr}"
+    );
+    assert!(!stale.exists() && live.exists());
 }
 
 #[test]
@@ -465,4 +487,26 @@ fn inspect_describes_files_and_datasets() {
     let text = dtpipe_ok(&["inspect", s(&out)]);
     assert!(text.contains("k=3"), "{text}");
     assert!(text.contains("source mh"), "{text}");
+    assert!(text.contains("previous action rule `episode`"), "{text}");
+
+    // --verify reads every shard; two flipped bytes (same size) are named.
+    let text = dtpipe_ok(&["inspect", "--verify", s(&out)]);
+    assert!(
+        text.contains("sizes and sha256 as the manifest says"),
+        "{text}"
+    );
+    let m = Manifest::load(&out).unwrap();
+    let shard = out.join(&m.windows(3).unwrap().shards[0].path);
+    let mut bytes = std::fs::read(&shard).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 1;
+    bytes[mid + 1] ^= 1;
+    std::fs::write(&shard, bytes).unwrap();
+    let e = common::dtpipe_err(&["inspect", "--verify", s(&out)]);
+    assert!(
+        e.contains(&shard.display().to_string()) && e.contains("rerun"),
+        "{e}"
+    );
+    let e = common::dtpipe_err(&["inspect", "--verify", s(&mh)]);
+    assert!(e.contains("--verify checks a dataset directory"), "{e}");
 }

@@ -70,10 +70,34 @@ fn train_from_a_toml_file_then_resume_with_more_steps() {
     assert!(out.contains("step 16"), "{out}");
     let steps = logged_steps(&run);
     assert_eq!(steps, vec![4, 6, 8, 12, 16]);
+    // --resume needs only --out; any other option that differs from the run's is refused.
+    let out = dtpipe_ok(&["train", "--out", s(&run), "--resume", "--steps", "20"]);
+    assert!(out.contains("step 20"), "{out}");
+    for (flag, value) in [("--lr", "0.01"), ("--batch", "8"), ("--context", "1")] {
+        let e = dtpipe_err(&["train", "--out", s(&run), "--resume", flag, value]);
+        assert!(
+            e.contains(&format!("{flag} {value} differs from the run's")),
+            "{flag}: {e}"
+        );
+    }
+    let e = dtpipe_err(&["train", "--out", s(&run), "--resume", "--preset", "small"]);
+    assert!(e.contains("--preset Small differs"), "{e}");
+    // The same values as the run's are accepted.
+    dtpipe_ok(&[
+        "train",
+        "--out",
+        s(&run),
+        "--resume",
+        "--batch",
+        "16",
+        "--steps",
+        "20",
+    ]);
+    assert_eq!(logged_steps(&run).last(), Some(&20));
 
     let shown = dtpipe_ok(&["inspect", s(&run)]);
     assert!(shown.contains("method     dt  (K = 3, head gmm"), "{shown}");
-    assert!(shown.contains("step 16 of 16"), "{shown}");
+    assert!(shown.contains("step 20 of 20"), "{shown}");
 }
 
 #[test]

@@ -2,7 +2,8 @@
 inference) accepts it, and onnxruntime computes the same outputs as tract and tch on the export's
 own check inputs (`dtpipe export-onnx --check-file`), padded windows and shorter windows included.
 
-Skipped when onnx or onnxruntime is not installed (they are not in requirements.txt)."""
+onnx and onnxruntime are in requirements.txt, so the set-up installs them: a missing one is a
+failed import, not a skip."""
 
 import json
 import os
@@ -12,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-onnx = pytest.importorskip("onnx")
-ort = pytest.importorskip("onnxruntime")
+import onnx
+import onnxruntime as ort
 
 REPO = Path(__file__).resolve().parents[2]
 DTPIPE = os.environ.get("DTPIPE_BIN", str(REPO / "target" / "debug" / "dtpipe"))

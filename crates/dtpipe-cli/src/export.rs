@@ -16,9 +16,13 @@ pub struct Args {
     /// `best`, `last` or a path to a checkpoint of this run.
     #[arg(long, default_value = "best")]
     checkpoint: String,
-    /// The ONNX file to write (replaced atomically; left alone when the check fails).
+    /// The ONNX file to write (under a temporary name, renamed once checked).
     #[arg(long)]
     output: PathBuf,
+    /// Replace an existing --output (only once the new file is written and checked; a failed
+    /// export leaves the old one as it was).
+    #[arg(long)]
+    overwrite: bool,
     /// ONNX opset (17 to 21; GELU is written in its erf form below 20).
     #[arg(long, default_value_t = dtpipe_export::DEFAULT_OPSET)]
     opset: i64,
@@ -32,6 +36,13 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
+    if args.output.exists() && !args.overwrite {
+        anyhow::bail!(
+            "output {} already exists (pass --overwrite to replace it)",
+            args.output.display()
+        );
+    }
+    crate::report_stale(&dtpipe_core::remove_stale_partials(&args.output));
     let export = export_run(
         &args.run,
         &args.checkpoint,

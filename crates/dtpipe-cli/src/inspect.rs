@@ -10,11 +10,33 @@ pub struct Args {
     /// A robomimic HDF5 file, a dataset directory written by `dtpipe preprocess`, or a run
     /// directory written by `dtpipe train`.
     path: PathBuf,
+    /// For a dataset directory: also check every shard against the manifest (exists, size,
+    /// sha256); a mismatch is an error naming the file.
+    #[arg(long)]
+    verify: bool,
 }
 
 pub fn run(args: Args) -> Result<()> {
+    if args.verify && !args.path.join(MANIFEST_FILE).exists() {
+        anyhow::bail!(
+            "--verify checks a dataset directory; {} has no {MANIFEST_FILE}",
+            args.path.display()
+        );
+    }
     if args.path.is_dir() && args.path.join(MANIFEST_FILE).exists() {
-        inspect_dataset(&args.path)
+        inspect_dataset(&args.path)?;
+        if args.verify {
+            let m = Manifest::load(&args.path)?;
+            let started = std::time::Instant::now();
+            let v = dtpipe_dataset::verify_shards(&args.path, &m.all_shards())?;
+            println!(
+                "  verified   {} shards, {:.1} MB: sizes and sha256 as the manifest says ({:.2} s)",
+                v.shards,
+                v.bytes as f64 / 1e6,
+                started.elapsed().as_secs_f64()
+            );
+        }
+        Ok(())
     } else if args.path.is_dir() && args.path.join(dtpipe_core::run::CONFIG_FILE).exists() {
         inspect_run(&args.path)
     } else {

@@ -64,6 +64,18 @@ impl From<TierArg> for Tier {
     }
 }
 
+/// One line for what a stage removed of a dead process's temporary outputs (nothing if none).
+pub fn report_stale(removed: &[std::path::PathBuf]) {
+    if !removed.is_empty() {
+        let names: Vec<String> = removed.iter().map(|p| p.display().to_string()).collect();
+        eprintln!(
+            "removed {} stale temporary output(s) of processes no longer running: {}",
+            removed.len(),
+            names.join(", ")
+        );
+    }
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)

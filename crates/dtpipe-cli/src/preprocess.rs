@@ -242,6 +242,7 @@ pub fn run(args: Args) -> Result<()> {
         .expect("valid template"),
     );
     let out = OutputDir::create(&args.output, args.overwrite)?;
+    crate::report_stale(out.stale_removed());
     let config = BuildConfig {
         contexts,
         obs_keys,

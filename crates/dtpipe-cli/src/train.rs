@@ -11,6 +11,8 @@ use dtpipe_train::{ModelOverrides, RunConfig, TrainOptions};
 use serde::Deserialize;
 use tch::Device;
 
+/// Options are `Option`s so that a `--config` file can supply them; each one's default (what
+/// applies when neither gives it) is in its help text, from `TrainConfig::default()`.
 #[derive(clap::Args)]
 pub struct Args {
     /// A dataset directory written by `dtpipe preprocess`.
@@ -22,78 +24,90 @@ pub struct Args {
     /// A TOML file with any of these options (flags given here win), e.g. pipelines/*.toml.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// dt, or a baseline: bc (K=1, no RTG, no previous action), bc-action, filtered-bc, rcbc.
+    /// dt, or a baseline: bc (K=1, no RTG, no previous action), bc-action, filtered-bc, rcbc
+    /// [default: dt].
     #[arg(long, value_enum)]
     method: Option<MethodArg>,
-    /// Context length K (the DT; baselines use 1). The dataset needs windows for it.
+    /// Context length K (the DT; baselines use 1). The dataset needs windows for it
+    /// [default: 20].
     #[arg(long)]
     context: Option<usize>,
-    /// Model size: tiny (tests), small (d=200, 3 layers), large (d=512, 4 layers).
+    /// Model size: tiny (tests), small (d=200, 3 layers), large (d=512, 4 layers)
+    /// [default: small].
     #[arg(long, value_enum)]
     preset: Option<PresetArg>,
     /// Policy head (default: gmm for dt/rcbc, gaussian for the BC baselines).
     #[arg(long, value_enum)]
     head: Option<HeadArg>,
-    /// Attention heads (must divide the model width).
+    /// Attention heads (must divide the model width) [default: the preset's, 8 for small and
+    /// large].
     #[arg(long)]
     heads: Option<usize>,
-    /// GMM modes.
+    /// GMM modes [default: 5].
     #[arg(long)]
     modes: Option<usize>,
-    /// Dropout on the embedding, FF and QKV (default 0.05).
+    /// Dropout on the embedding, FF and QKV [default: 0.05].
     #[arg(long)]
     dropout: Option<f64>,
-    /// Optimizer steps (default 10000).
+    /// Optimizer steps [default: 10000].
     #[arg(long, conflicts_with = "epochs")]
     steps: Option<u64>,
     /// Passes over the training windows, instead of --steps.
     #[arg(long)]
     epochs: Option<f64>,
+    /// Windows per optimizer step [default: 256].
     #[arg(long)]
     batch: Option<usize>,
+    /// AdamW learning rate after warmup [default: 0.0005].
     #[arg(long)]
     lr: Option<f64>,
+    /// AdamW weight decay, on linear weight matrices only [default: 0.0001].
     #[arg(long)]
     weight_decay: Option<f64>,
-    /// Linear warmup from ~0 over this many steps.
+    /// Linear warmup from ~0 over this many steps [default: 2000].
     #[arg(long)]
     warmup_steps: Option<u64>,
-    /// After warmup: constant or cosine (to zero at the last step).
+    /// After warmup: constant or cosine (to zero at the last step) [default: constant].
     #[arg(long, value_enum)]
     schedule: Option<ScheduleArg>,
-    /// Global gradient-norm clip.
+    /// Global gradient-norm clip [default: 5.0].
     #[arg(long)]
     grad_clip: Option<f64>,
+    /// Seeds the initialization, dropout and the order of the training windows [default: 0].
     #[arg(long)]
     seed: Option<u64>,
-    /// Write a metrics row every N steps.
+    /// Write a metrics row every N steps [default: 10].
     #[arg(long)]
     log_every: Option<u64>,
-    /// Validation loss every N steps.
+    /// Validation loss every N steps [default: 500].
     #[arg(long)]
     eval_every: Option<u64>,
-    /// Save the `last` checkpoint every N steps.
+    /// Save the `last` checkpoint every N steps [default: 1000].
     #[arg(long)]
     checkpoint_every: Option<u64>,
-    /// Rows in the loader's shuffle buffer.
+    /// Rows in the loader's shuffle buffer [default: 32768].
     #[arg(long)]
     shuffle_buffer: Option<usize>,
-    /// filtered-bc: the fraction of training episodes kept, best returns first (default 0.1).
+    /// filtered-bc: the fraction of training episodes kept, best returns first [default: 0.1].
     #[arg(long)]
     filter_top: Option<f64>,
-    /// cpu, cuda or cuda:N.
+    /// cpu, cuda or cuda:N [default: cpu].
     #[arg(long)]
     device: Option<String>,
-    /// Intra-op threads for libtorch (default: see README "Training speed").
+    /// Intra-op threads for libtorch [default: the CPU count; see README "Training speed"].
     #[arg(long)]
     threads: Option<usize>,
-    /// Continue the run in --out from its last checkpoint (optimizer state included); only
-    /// --steps may change.
+    /// Continue the run in --out from its last checkpoint (optimizer state included). Needs only
+    /// --out (the dataset is the run's own); any other option given must equal the run's, except
+    /// --steps, which may extend it.
     #[arg(long)]
     resume: bool,
     /// Replace an existing run directory in --out.
     #[arg(long)]
     overwrite: bool,
+    /// Skip checking the dataset's shards against the manifest's sha256 before the first step.
+    #[arg(long)]
+    no_verify: bool,
 }
 
 /// The TOML form of the same options (kebab-case or snake_case keys).
@@ -230,29 +244,185 @@ fn default_threads() -> usize {
         .unwrap_or(1)
 }
 
+/// On `--resume`, every option given (as a flag or in `--config`) must equal the run's own:
+/// a resumed run continues the same schedule bit for bit, and only `--steps` may extend it.
+fn check_resume_flags(args: &Args, file: &FileArgs, saved: &RunConfig) -> Result<()> {
+    let (m, t) = (&saved.model, &saved.train);
+    if args.epochs.or(file.epochs).is_some() {
+        bail!("--epochs cannot be given with --resume (extend the run with --steps)");
+    }
+    let text = |v: &dyn std::fmt::Display| v.to_string();
+    let mut given: Vec<(&str, Option<String>, String)> = vec![
+        (
+            "--method",
+            args.method
+                .map(Method::from)
+                .or(file.method)
+                .map(|v| text(&v.name())),
+            saved.method.name().into(),
+        ),
+        (
+            "--head",
+            args.head
+                .map(HeadKind::from)
+                .or(file.head)
+                .map(|v| text(&v.name())),
+            m.head.name().into(),
+        ),
+        (
+            "--heads",
+            args.heads.or(file.heads).map(|v| text(&v)),
+            text(&m.heads),
+        ),
+        (
+            "--modes",
+            args.modes.or(file.modes).map(|v| text(&v)),
+            text(&m.modes),
+        ),
+        (
+            "--dropout",
+            args.dropout.or(file.dropout).map(|v| text(&v)),
+            text(&m.dropout_embedding),
+        ),
+        (
+            "--batch",
+            args.batch.or(file.batch).map(|v| text(&v)),
+            text(&t.batch),
+        ),
+        ("--lr", args.lr.or(file.lr).map(|v| text(&v)), text(&t.lr)),
+        (
+            "--weight-decay",
+            args.weight_decay.or(file.weight_decay).map(|v| text(&v)),
+            text(&t.weight_decay),
+        ),
+        (
+            "--warmup-steps",
+            args.warmup_steps.or(file.warmup_steps).map(|v| text(&v)),
+            text(&t.warmup_steps),
+        ),
+        (
+            "--schedule",
+            args.schedule
+                .map(Schedule::from)
+                .or(file.schedule)
+                .map(|v| format!("{v:?}")),
+            format!("{:?}", t.schedule),
+        ),
+        (
+            "--grad-clip",
+            args.grad_clip.or(file.grad_clip).map(|v| text(&v)),
+            text(&t.grad_clip),
+        ),
+        (
+            "--seed",
+            args.seed.or(file.seed).map(|v| text(&v)),
+            text(&t.seed),
+        ),
+        (
+            "--log-every",
+            args.log_every.or(file.log_every).map(|v| text(&v)),
+            text(&t.log_every),
+        ),
+        (
+            "--eval-every",
+            args.eval_every.or(file.eval_every).map(|v| text(&v)),
+            text(&t.eval_every),
+        ),
+        (
+            "--checkpoint-every",
+            args.checkpoint_every
+                .or(file.checkpoint_every)
+                .map(|v| text(&v)),
+            text(&t.checkpoint_every),
+        ),
+        (
+            "--shuffle-buffer",
+            args.shuffle_buffer
+                .or(file.shuffle_buffer)
+                .map(|v| text(&v)),
+            text(&t.shuffle_buffer),
+        ),
+        (
+            "--filter-top",
+            args.filter_top.or(file.filter_top).map(|v| text(&v)),
+            text(&t.filter_top),
+        ),
+        (
+            "--device",
+            args.device.clone().or(file.device.clone()),
+            saved.device.clone(),
+        ),
+        (
+            "--threads",
+            args.threads.or(file.threads).map(|v| text(&v)),
+            text(&saved.threads),
+        ),
+    ];
+    // K is the method's own for the baselines; the preset is what fixed the sizes.
+    if saved.method == Method::Dt {
+        given.push((
+            "--context",
+            args.context.or(file.context).map(|v| text(&v)),
+            text(&m.context),
+        ));
+    }
+    if let Some(preset) = args.preset.map(Preset::from).or(file.preset) {
+        let (d, ff, layers, _) = preset.sizes();
+        if (d, ff, layers) != (m.d_model, m.d_ff, m.layers) {
+            bail!(
+                "--preset {preset:?} differs from the run's model (d = {}, ff = {}, {} layers); \
+                 only --steps may change on resume",
+                m.d_model,
+                m.d_ff,
+                m.layers
+            );
+        }
+    }
+    for (flag, value, theirs) in given {
+        if let Some(value) = value
+            && value != theirs
+        {
+            bail!(
+                "{flag} {value} differs from the run's {theirs}; only --steps may change on resume"
+            );
+        }
+    }
+    Ok(())
+}
+
 pub fn run(args: Args) -> Result<()> {
     let file = match &args.config {
         Some(path) => read_file(path)?,
         None => FileArgs::default(),
     };
-    let data = args
-        .data
-        .or(file.data)
-        .context("--data is required (or `data` in --config)")?;
     let out = args
         .out
-        .or(file.out)
+        .clone()
+        .or(file.out.clone())
         .context("--out is required (or `out` in --config)")?;
+    let saved = if args.resume {
+        let saved = RunConfig::load(&out)
+            .with_context(|| format!("--resume: {} is not a run directory", out.display()))?;
+        check_resume_flags(&args, &file, &saved)
+            .with_context(|| format!("--resume {}", out.display()))?;
+        Some(saved)
+    } else {
+        None
+    };
+    // A resumed run's dataset is the one its config names (its manifest hash is checked).
+    let data = match (args.data.clone().or(file.data.clone()), &saved) {
+        (Some(data), _) => data,
+        (None, Some(saved)) => PathBuf::from(&saved.data.dir),
+        (None, None) => bail!("--data is required (or `data` in --config)"),
+    };
 
-    let train = if args.resume {
+    let train = if let Some(saved) = &saved {
         // A resumed run keeps its schedule; only a new --steps extends it.
-        let mut saved = RunConfig::load(&out)
-            .with_context(|| format!("--resume: {} is not a run directory", out.display()))?
-            .train;
+        let mut train = saved.train.clone();
         if let Some(steps) = args.steps.or(file.steps) {
-            saved.steps = steps;
+            train.steps = steps;
         }
-        saved
+        train
     } else {
         let d = TrainConfig::default();
         TrainConfig {
@@ -297,11 +467,13 @@ pub fn run(args: Args) -> Result<()> {
         args.device
             .as_deref()
             .or(file.device.as_deref())
+            .or(saved.as_ref().map(|c| c.device.as_str()))
             .unwrap_or("cpu"),
     )?;
     let threads = args
         .threads
         .or(file.threads)
+        .or(saved.as_ref().map(|c| c.threads))
         .unwrap_or_else(default_threads);
 
     let stop = Arc::new(AtomicBool::new(false));
@@ -344,6 +516,7 @@ pub fn run(args: Args) -> Result<()> {
         resume: args.resume,
         overwrite: args.overwrite,
         progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        verify_data: !args.no_verify,
         stop: Some(stop),
     };
     let report = dtpipe_train::train(&opts)?;
@@ -360,10 +533,9 @@ pub fn run(args: Args) -> Result<()> {
     if report.interrupted {
         eprintln!(
             "interrupted at step {}: checkpoint saved; continue with `dtpipe train --out {} \
-             --data {} --resume`",
+             --resume`",
             report.step,
             report.run.display(),
-            opts.data.display()
         );
         std::process::exit(130);
     }
@@ -391,6 +563,47 @@ mod tests {
             }
         }
         assert!(seen >= 3, "only {seen} pipeline configs found");
+    }
+
+    /// The defaults the help text states are the ones that apply.
+    #[test]
+    fn the_help_states_the_defaults_that_apply() {
+        use clap::CommandFactory;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: Args,
+        }
+        let help = Cli::command().render_long_help().to_string();
+        let d = TrainConfig::default();
+        for (flag, value) in [
+            ("--steps", d.steps.to_string()),
+            ("--batch", d.batch.to_string()),
+            ("--lr", d.lr.to_string()),
+            ("--weight-decay", d.weight_decay.to_string()),
+            ("--warmup-steps", d.warmup_steps.to_string()),
+            ("--grad-clip", format!("{:.1}", d.grad_clip)),
+            ("--seed", d.seed.to_string()),
+            ("--log-every", d.log_every.to_string()),
+            ("--eval-every", d.eval_every.to_string()),
+            ("--checkpoint-every", d.checkpoint_every.to_string()),
+            ("--shuffle-buffer", d.shuffle_buffer.to_string()),
+            ("--filter-top", d.filter_top.to_string()),
+        ] {
+            let at = help
+                .find(&format!("{flag} <"))
+                .unwrap_or_else(|| panic!("{flag}"));
+            let next = help[at + 2..]
+                .find("\n      --")
+                .map_or(help.len(), |i| at + 2 + i);
+            // Wrapped lines joined back.
+            let text: Vec<&str> = help[at..next].split_whitespace().collect();
+            let text = text.join(" ");
+            assert!(
+                text.contains(&format!("[default: {value}]")),
+                "{flag}: {text}"
+            );
+        }
     }
 
     #[test]

@@ -23,6 +23,62 @@ pub fn partial_path(path: &Path) -> PathBuf {
     path.with_file_name(name)
 }
 
+/// The process id in a temporary name [`partial_path`] made for `path` (`None` for any other
+/// name).
+fn partial_pid(path: &Path, candidate: &str) -> Option<u32> {
+    let (stem, ext) = match (path.file_stem(), path.extension()) {
+        (Some(stem), Some(ext)) => (stem.to_string_lossy(), Some(ext.to_string_lossy())),
+        _ => (path.file_name()?.to_string_lossy(), None),
+    };
+    let rest = candidate.strip_prefix(&format!(".{stem}.partial-"))?;
+    let digits = match &ext {
+        Some(ext) => rest.strip_suffix(&format!(".{ext}"))?,
+        None => rest,
+    };
+    digits.parse().ok()
+}
+
+/// Whether process `pid` is running (Linux: `/proc/<pid>` exists). Where that cannot be told,
+/// every process counts as running, so nothing is removed.
+fn is_running(pid: u32) -> bool {
+    let proc = Path::new("/proc");
+    !proc.join("self").exists() || proc.join(pid.to_string()).exists()
+}
+
+/// Removes the temporary outputs for `path` that processes no longer running left behind (a
+/// killed stage's `.<name>.partial-<pid>`), and returns what it removed; those of running
+/// processes, this one's included, are left alone.
+pub fn remove_stale_partials(path: &Path) -> Vec<PathBuf> {
+    let parent = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return Vec::new();
+    };
+    let mut removed = Vec::new();
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(pid) = partial_pid(path, &name) else {
+            continue;
+        };
+        if pid == std::process::id() || is_running(pid) {
+            continue;
+        }
+        let stale = entry.path();
+        let gone = if stale.is_dir() {
+            std::fs::remove_dir_all(&stale)
+        } else {
+            std::fs::remove_file(&stale)
+        };
+        if gone.is_ok() {
+            removed.push(stale);
+        }
+    }
+    removed.sort();
+    removed
+}
+
 fn with_path(e: io::Error, what: &str, path: &Path) -> io::Error {
     io::Error::new(e.kind(), format!("cannot {what} {}: {e}", path.display()))
 }
@@ -71,6 +127,30 @@ mod tests {
             partial_path(Path::new("data/lift-all")),
             PathBuf::from(format!("data/.lift-all.partial-{pid}"))
         );
+    }
+
+    #[test]
+    fn stale_partials_of_dead_processes_are_removed_and_live_ones_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("policy.onnx");
+        // pid 4194305 is above Linux's pid_max limit, so no process has it.
+        let dead = dir.path().join(".policy.partial-4194305.onnx");
+        let mine = partial_path(&path);
+        let dead_dir = dir.path().join(".policy.onnx.partial-4194305");
+        let other = dir.path().join(".other.partial-4194305.onnx");
+        for f in [&dead, &mine, &other] {
+            std::fs::write(f, b"x").unwrap();
+        }
+        std::fs::create_dir(&dead_dir).unwrap();
+        assert_eq!(remove_stale_partials(&path), vec![dead.clone()]);
+        assert!(mine.exists() && other.exists() && !dead.exists());
+        // A directory output's partial, with what it held.
+        let out = dir.path().join("data");
+        let a = dir.path().join(".data.partial-4194305");
+        std::fs::create_dir(&a).unwrap();
+        std::fs::write(a.join("manifest.json"), b"{}").unwrap();
+        assert_eq!(remove_stale_partials(&out), vec![a]);
+        assert!(dead_dir.exists(), "not a name made for `policy.onnx`");
     }
 
     #[test]

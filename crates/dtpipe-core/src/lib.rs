@@ -23,7 +23,7 @@ pub mod stats;
 pub mod tier;
 pub mod token;
 
-pub use atomic::{partial_path, replace_atomically, write_atomic};
+pub use atomic::{partial_path, remove_stale_partials, replace_atomically, write_atomic};
 pub use config::{
     HeadKind, Method, ModelConfig, Normalization, Preset, Schedule, TrainConfig, input_mask,
 };

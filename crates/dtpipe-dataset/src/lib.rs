@@ -19,10 +19,12 @@ pub mod manifest;
 mod output_dir;
 pub mod read;
 mod tables;
+pub mod verify;
 pub mod windows;
 
 pub use build::{BuildConfig, DEFAULT_VALID_FRACTION, InputSource, VALID_MASK, build_dataset};
 pub use hashing::sha256_file;
 pub use manifest::{EpisodeRef, MANIFEST_FILE, Manifest, Split, SplitRule};
 pub use output_dir::OutputDir;
+pub use verify::{Verified, verify_shards};
 pub use windows::ContextWindow;

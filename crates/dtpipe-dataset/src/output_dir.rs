@@ -10,6 +10,7 @@ pub struct OutputDir {
     dest: PathBuf,
     temp: PathBuf,
     committed: bool,
+    stale_removed: Vec<PathBuf>,
 }
 
 impl OutputDir {
@@ -20,8 +21,7 @@ impl OutputDir {
                 dest.display()
             );
         }
-        let name = dest
-            .file_name()
+        dest.file_name()
             .with_context(|| format!("output {} has no file name", dest.display()))?;
         let parent = match dest.parent() {
             Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
@@ -29,11 +29,9 @@ impl OutputDir {
         };
         std::fs::create_dir_all(&parent)
             .with_context(|| format!("cannot create {}", parent.display()))?;
-        let temp = parent.join(format!(
-            ".{}.partial-{}",
-            name.to_string_lossy(),
-            std::process::id()
-        ));
+        // What a killed earlier run left (its process is gone); a running one's is kept.
+        let stale_removed = dtpipe_core::remove_stale_partials(dest);
+        let temp = dtpipe_core::partial_path(&parent.join(dest.file_name().expect("checked")));
         if temp.exists() {
             std::fs::remove_dir_all(&temp)
                 .with_context(|| format!("cannot clear {}", temp.display()))?;
@@ -43,7 +41,13 @@ impl OutputDir {
             dest: dest.to_path_buf(),
             temp,
             committed: false,
+            stale_removed,
         })
+    }
+
+    /// The temporary outputs of dead processes that [`Self::create`] removed.
+    pub fn stale_removed(&self) -> &[PathBuf] {
+        &self.stale_removed
     }
 
     /// Where to write while building.

@@ -78,6 +78,26 @@ pub struct EvalOptions {
     pub faults: FaultPlan,
 }
 
+/// Targets that resolve to the same return run once: on a mixed dataset p0, p25 and p50 are
+/// often all 0. The kept entry is the first's, labelled with every name that gave it
+/// (`p0=p25=p50`); the order of first appearance is kept.
+pub fn merge_equal_targets(targets: Vec<(String, f32)>) -> Vec<(String, f32)> {
+    let mut merged: Vec<(String, f32)> = Vec::with_capacity(targets.len());
+    for (label, value) in targets {
+        match merged
+            .iter_mut()
+            .find(|(_, v)| v.to_bits() == value.to_bits())
+        {
+            Some((kept, _)) => {
+                kept.push('=');
+                kept.push_str(&label);
+            }
+            None => merged.push((label, value)),
+        }
+    }
+    merged
+}
+
 /// The task a robomimic `env_args` builds.
 pub fn task_of_env_args(env_args: &Value) -> Result<Task> {
     let name = env_args
@@ -165,10 +185,11 @@ pub fn run(
             let reward: RewardSpec = meta.reward;
             ensure!(!targets.is_empty(), "no target return to evaluate");
             let targets = if meta.use_rtg {
-                targets
+                let resolved = targets
                     .iter()
                     .map(|t| Ok((t.to_string(), t.resolve(meta)?)))
-                    .collect::<Result<Vec<_>>>()?
+                    .collect::<Result<Vec<_>>>()?;
+                merge_equal_targets(resolved)
             } else {
                 // Behaviour cloning: the graph zeroes its RTG inputs, so every target gives the
                 // same episodes. One pass, reported with target `none`.
@@ -265,5 +286,30 @@ pub fn run(
             };
             Ok(Report::new(ctx, &plan, &outcome))
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn equal_targets_run_once_under_every_name() {
+        let targets = vec![
+            ("p0".to_owned(), 0.0),
+            ("p25".to_owned(), 0.0),
+            ("p50".to_owned(), 0.0),
+            ("p75".to_owned(), 431.0),
+            ("p100".to_owned(), 470.0),
+            ("470".to_owned(), 470.0),
+        ];
+        assert_eq!(
+            merge_equal_targets(targets),
+            vec![
+                ("p0=p25=p50".to_owned(), 0.0),
+                ("p75".to_owned(), 431.0),
+                ("p100=470".to_owned(), 470.0),
+            ]
+        );
     }
 }

@@ -24,7 +24,8 @@
 //!   added at, so every add is same-shape.
 //!
 //! Folding and the rewritten softmax round differently from the trainer; the export's own check
-//! and the parity tests hold the outputs to 1e-4 · max(1, |tch|).
+//! (`verify::TOLERANCE`) holds the outputs to 1e-3 · max(1, |tch|), and the parity tests hold
+//! their fixed models to 1e-4 (widened to tch's own sensitivity where attention is sharp).
 
 use anyhow::{Result, bail};
 use tract_onnx::pb;

@@ -56,6 +56,7 @@ fn train_run(
         resume: false,
         overwrite: false,
         progress: false,
+        verify_data: true,
         stop: None,
     };
     train(&opts).expect("toy training");

@@ -57,6 +57,9 @@ pub struct TrainOptions {
     /// Replace an existing run directory.
     pub overwrite: bool,
     pub progress: bool,
+    /// Check the shards training reads against the manifest's sha256 before the first step
+    /// (hashed while the data plan, validation windows and model are prepared).
+    pub verify_data: bool,
     /// Set (e.g. by a Ctrl-C handler) to stop after the current step with a checkpoint.
     pub stop: Option<Arc<AtomicBool>>,
 }
@@ -291,6 +294,33 @@ fn check_data_matches(
     Ok(())
 }
 
+/// The shard check running beside the data plan: verified shards and the time it took.
+type Verifying = std::thread::JoinHandle<Result<(dtpipe_dataset::Verified, std::time::Duration)>>;
+
+/// Starts checking the shards that context `k` reads against the manifest on another thread,
+/// when the options ask for it.
+fn start_verify(opts: &TrainOptions, manifest: &Manifest, k: usize) -> Option<Verifying> {
+    opts.verify_data.then(|| {
+        let (dir, manifest) = (opts.data.clone(), manifest.clone());
+        std::thread::spawn(move || {
+            let started = Instant::now();
+            dtpipe_dataset::verify_shards(&dir, &manifest.shards_for(k))
+                .map(|v| (v, started.elapsed()))
+        })
+    })
+}
+
+/// A failed read of the data as the shard check explains it: a changed shard is the cause
+/// to report (it names the file and what to rerun), else `e` itself.
+fn corrupt_or(verifying: &mut Option<Verifying>, e: anyhow::Error) -> anyhow::Error {
+    if let Some(handle) = verifying.take()
+        && let Ok(Err(corrupt)) = handle.join()
+    {
+        return corrupt;
+    }
+    e
+}
+
 /// libtorch's random generator is one per process: runs in one process take turns, or their
 /// initializations and dropout masks would interleave and neither would be reproducible.
 static ONE_RUN_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -315,6 +345,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
     let run = &opts.out;
     let config_exists = run.join(CONFIG_FILE).exists();
 
+    let mut verifying = None;
     let (config, resume_from, plan) = if opts.resume {
         if !config_exists {
             bail!(
@@ -331,12 +362,14 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
         if !last.exists() {
             bail!("--resume: {} has no checkpoint yet", last.display());
         }
+        verifying = start_verify(opts, &manifest, config.model.context);
         let plan = DataPlan::new(
             &opts.data,
             &manifest,
             config.model.context,
             episode_filter(config.method, &config.train),
-        )?;
+        )
+        .map_err(|e| corrupt_or(&mut verifying, e))?;
         (config, Some(last), plan)
     } else {
         if run.exists() && std::fs::read_dir(run)?.next().is_some() {
@@ -358,12 +391,16 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
                 .with_context(|| format!("cannot remove {}", run.display()))?;
         }
         let context = opts.method.fixed_context().unwrap_or(opts.context);
+        if manifest.windows(context).is_some() {
+            verifying = start_verify(opts, &manifest, context);
+        }
         let plan = DataPlan::new(
             &opts.data,
             &manifest,
             context,
             episode_filter(opts.method, &opts.train),
-        )?;
+        )
+        .map_err(|e| corrupt_or(&mut verifying, e))?;
         let mut config = fresh_config(opts, &manifest, &plan, manifest_sha.clone())?;
         if let Some(epochs) = opts.epochs {
             anyhow::ensure!(epochs > 0.0, "--epochs must be positive");
@@ -376,7 +413,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
     let train_cfg = config.train.clone();
     let k = config.model.context;
     let plan = Arc::new(plan);
-    let valid = load_valid(&plan, train_cfg.max_valid_windows)?;
+    let valid = load_valid(&plan, train_cfg.max_valid_windows)
+        .map_err(|e| corrupt_or(&mut verifying, e))?;
 
     let (mut vs, model) = build_model(&config, opts.device)?;
     let mut optimizer = AdamW::new(
@@ -390,6 +428,17 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
         step: 0,
         best_val_loss: f64::INFINITY,
     };
+    if let Some(handle) = verifying {
+        let (v, took) = handle
+            .join()
+            .map_err(|_| anyhow::anyhow!("the shard check panicked"))??;
+        tracing::info!(
+            "verified {} shards ({:.1} MB) against the manifest in {:.2} s",
+            v.shards,
+            v.bytes as f64 / 1e6,
+            took.as_secs_f64()
+        );
+    }
     std::fs::create_dir_all(run.join(CHECKPOINT_DIR))
         .with_context(|| format!("cannot create {}", run.display()))?;
     if let Some(path) = &resume_from {
@@ -398,6 +447,28 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
         optimizer.load_state(&tensors)?;
         state = load_trainer_state(&tensors, path)?;
         tracing::info!("resuming {} at step {}", run.display(), state.step);
+    }
+    // What a killed earlier run of this directory left (its process is gone).
+    let stale: Vec<PathBuf> = [
+        run.join(CONFIG_FILE),
+        run.join(crate::run::METRICS_FILE),
+        run.join(PLOT_FILE),
+        checkpoint_path(run, "last"),
+        checkpoint_path(run, "best"),
+    ]
+    .iter()
+    .flat_map(|p| dtpipe_core::remove_stale_partials(p))
+    .collect();
+    if !stale.is_empty() {
+        tracing::warn!(
+            "removed {} stale temporary file(s) of processes no longer running: {}",
+            stale.len(),
+            stale
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
     }
     config.save(run)?;
     let mut metrics = MetricsLog::open(run, state.step)?;

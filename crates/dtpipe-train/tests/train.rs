@@ -35,6 +35,7 @@ fn options(data: &Path, out: PathBuf, method: Method, context: usize, steps: u64
         resume: false,
         overwrite: false,
         progress: false,
+        verify_data: true,
         stop: None,
     }
 }
@@ -312,9 +313,36 @@ fn bad_data_and_config_are_refused() {
         "{e}"
     );
 
-    // A shard that changed after preprocess.
+    // Two bytes flipped in the middle of a shard, same size: its sha256 gives it away (and
+    // --no-verify trains on it, as asked).
     let manifest = dtpipe_dataset::Manifest::load(&data).unwrap();
     let shard = data.join(&manifest.windows(3).unwrap().shards[0].path);
+    let original = std::fs::read(&shard).unwrap();
+    let mut flipped = original.clone();
+    let mid = flipped.len() / 2;
+    flipped[mid] ^= 0xff;
+    flipped[mid + 1] ^= 0xff;
+    std::fs::write(&shard, &flipped).unwrap();
+    let e = error_of(&options(
+        &data,
+        tmp.path().join("flipped"),
+        Method::Dt,
+        3,
+        5,
+    ));
+    assert!(
+        e.contains(&shard.display().to_string())
+            && e.contains("is not the manifest's")
+            && e.contains("rerun it"),
+        "{e}"
+    );
+    assert!(
+        !tmp.path().join("flipped").join("config.json").exists(),
+        "a refused run writes nothing"
+    );
+    std::fs::write(&shard, &original).unwrap();
+
+    // A shard that changed size after preprocess.
     let mut bytes = std::fs::read(&shard).unwrap();
     bytes.extend_from_slice(b"junk");
     std::fs::write(&shard, bytes).unwrap();

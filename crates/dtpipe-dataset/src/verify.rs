@@ -1,0 +1,75 @@
+//! Checking a dataset's files against its manifest: every listed shard exists, has the size and
+//! the sha256 the manifest recorded. A mismatch names the file and says to rerun preprocess.
+
+use std::path::Path;
+
+use anyhow::{Context, Result, bail};
+use rayon::prelude::*;
+
+use crate::hashing::sha256_file;
+use crate::manifest::{Manifest, Shard};
+
+/// What a check read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Verified {
+    pub shards: usize,
+    pub bytes: u64,
+}
+
+/// Checks `shards` of the dataset in `dir` (hashed in parallel).
+pub fn verify_shards(dir: &Path, shards: &[&Shard]) -> Result<Verified> {
+    shards.par_iter().try_for_each(|shard| {
+        let path = dir.join(&shard.path);
+        let bytes = std::fs::metadata(&path)
+            .with_context(|| {
+                format!(
+                    "{}: listed in the manifest but missing; rerun `dtpipe preprocess`",
+                    path.display()
+                )
+            })?
+            .len();
+        if bytes != shard.bytes {
+            bail!(
+                "{}: {bytes} bytes, the manifest says {}: the file changed after `dtpipe \
+                 preprocess`; rerun it to rebuild the dataset",
+                path.display(),
+                shard.bytes
+            );
+        }
+        let sha = sha256_file(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        if sha != shard.sha256 {
+            bail!(
+                "{}: sha256 {} is not the manifest's {}: the file changed after `dtpipe \
+                 preprocess`; rerun it to rebuild the dataset",
+                path.display(),
+                &sha[..12],
+                &shard.sha256[..12.min(shard.sha256.len())]
+            );
+        }
+        Ok(())
+    })?;
+    Ok(Verified {
+        shards: shards.len(),
+        bytes: shards.iter().map(|s| s.bytes).sum(),
+    })
+}
+
+impl Manifest {
+    /// The shards training with context `k` reads: the steps table and `windows/k=K`.
+    pub fn shards_for(&self, k: usize) -> Vec<&Shard> {
+        self.steps
+            .shards
+            .iter()
+            .chain(self.windows(k).into_iter().flat_map(|w| &w.shards))
+            .collect()
+    }
+
+    /// Every shard the manifest lists.
+    pub fn all_shards(&self) -> Vec<&Shard> {
+        self.steps
+            .shards
+            .iter()
+            .chain(self.windows.iter().flat_map(|w| &w.shards))
+            .collect()
+    }
+}
