@@ -48,7 +48,7 @@ for rule in episode window; do
     "$dtpipe" train --data "$data" --out "$run" --method dt --context 3 --preset small \
       --steps "$steps" --batch 256 --warmup-steps 500 --eval-every 250 --seed 0 --overwrite
   fi
-  "$dtpipe" export-onnx --run "$run" --checkpoint last --output "$work/dt3-$rule.onnx"
+  "$dtpipe" export-onnx --run "$run" --checkpoint last --output "$work/dt3-$rule.onnx" --overwrite
   "$dtpipe" eval --policy "$work/dt3-$rule.onnx" --task lift --episodes "$episodes" --workers 2 \
     --horizon 200 --seed 0 --target-rtg p95 --report "$results/eval-$rule.json" --overwrite
 done

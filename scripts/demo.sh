@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The main job end to end on the embedded default: a small Lift "All" set (PH + MH + MG) collected
-# in robosuite with dtpipe's scripted operators → `dtpipe preprocess` → `dtpipe train` (a short
-# DT-3 and naive-BC run on CPU) → `dtpipe export-onnx` → `dtpipe eval` (10 episodes each in
-# robosuite), ending with both eval tables. Output under out/demo/. About 10 minutes on a 2-core
-# machine after the one-time set-up and build.
+# in robosuite with dtpipe's scripted operators → `dtpipe preprocess` → `dtpipe train` (DT-3 and
+# naive BC, 2000 CPU steps each) → `dtpipe export-onnx` → `dtpipe eval` (30 episodes each in
+# robosuite, on the same starts), ending with both eval tables and one line comparing them.
+# Output under out/demo/. Its wall time on a 2-core machine is in the README.
 set -euo pipefail
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$repo"
@@ -30,18 +30,32 @@ $dtpipe preprocess \
   --output "$out/lift-all" --context 1,3 --overwrite
 $dtpipe inspect "$out/lift-all"
 
-say "train: DT-3 (small preset, GMM head) and naive BC (K = 1, Gaussian head), 600 CPU steps each"
+steps=2000
+say "train: DT-3 (small preset, GMM head) and naive BC (K = 1, Gaussian head), $steps CPU steps each"
 $dtpipe train --data "$out/lift-all" --out "$out/runs/dt3" --method dt --context 3 --preset small \
-  --steps 600 --warmup-steps 100 --eval-every 100 --overwrite
+  --steps $steps --warmup-steps 500 --eval-every 250 --seed 0 --overwrite
 $dtpipe train --data "$out/lift-all" --out "$out/runs/bc" --method bc --preset small \
-  --steps 600 --warmup-steps 100 --eval-every 100 --overwrite
+  --steps $steps --warmup-steps 500 --eval-every 250 --seed 0 --overwrite
 
-say "export-onnx: each run's best checkpoint, verified against tch with tract"
-$dtpipe export-onnx --run "$out/runs/dt3" --output "$out/dt3.onnx" --overwrite
-$dtpipe export-onnx --run "$out/runs/bc" --output "$out/bc.onnx" --overwrite
+say "export-onnx: each run's last checkpoint, verified against tch with tract"
+$dtpipe export-onnx --run "$out/runs/dt3" --checkpoint last --output "$out/dt3.onnx" --overwrite
+$dtpipe export-onnx --run "$out/runs/bc" --checkpoint last --output "$out/bc.onnx" --overwrite
 
-say "eval: 10 episodes each in robosuite Lift (horizon 200, 2 env workers, DT conditioned on p95)"
-$dtpipe eval --policy "$out/bc.onnx" --task lift --episodes 10 --workers 2 --report "$out/eval-bc.json" --overwrite
-$dtpipe eval --policy "$out/dt3.onnx" --task lift --episodes 10 --workers 2 --report "$out/eval-dt3.json" --overwrite
+episodes=30
+say "eval: $episodes episodes each in robosuite Lift on the same starts (eval seed 0, horizon 200, 2 env workers, DT conditioned on p95)"
+$dtpipe eval --policy "$out/bc.onnx" --task lift --episodes $episodes --workers 2 --seed 0 \
+  --report "$out/eval-bc.json" --overwrite
+$dtpipe eval --policy "$out/dt3.onnx" --task lift --episodes $episodes --workers 2 --seed 0 \
+  --report "$out/eval-dt3.json" --overwrite
 say "done in $(( $(date +%s) - started )) s: data in $out/lift-all, runs in $out/runs, policies $out/*.onnx, reports $out/eval-*.json"
-echo "A smoke run of the whole path on a tiny data set and schedule, not a trained policy: see README \"Pilot\" for a longer run."
+.venv/bin/python - "$out" "$steps" <<'EOF'
+import json, sys
+out, steps = sys.argv[1], sys.argv[2]
+def line(name, path):
+    r = json.load(open(f"{out}/{path}"))["results"][0]
+    lo, hi = r["success_ci95"]
+    return f"{name} {r['successes']}/{r['finished']} ({100 * r['success_rate']:.0f}%, 95% Wilson [{100 * lo:.0f}, {100 * hi:.0f}]%)"
+print(f"Shown: on the same {json.load(open(f'{out}/eval-dt3.json'))['results'][0]['finished']} Lift starts, "
+      f"{line('DT-3', 'eval-dt3.json')} against {line('naive BC', 'eval-bc.json')}, each trained "
+      f"{steps} steps on 110 mixed-quality demos (one seed, a short schedule: see README for longer runs).")
+EOF
