@@ -54,16 +54,18 @@ for rule in episode window; do
 done
 
 say "table"
-.venv/bin/python - "$results" "$steps" <<'EOF' | tee "$results/results.md"
+build="$("$dtpipe" --version), binary $dtpipe, commit $(git rev-parse --short HEAD)"
+.venv/bin/python - "$results" "$steps" "$build" <<'EOF' | tee "$results/results.md"
 import json, sys
 from pathlib import Path
-results, steps = Path(sys.argv[1]), sys.argv[2]
+results, steps, build = Path(sys.argv[1]), sys.argv[2], sys.argv[3]
 print("# Token rule: DT-3 trained and evaluated with `episode` vs `window`\n")
 print(f"Made by `STEPS={steps} bash scripts/ab_token_rule.sh`. Data: Lift PH 40 + MH 60 + MG 300")
 print("demos collected by dtpipe's scripted operators (seeds 101-103). `small` DT-3, GMM head,")
 print(f"{steps} steps, batch 256, warmup 500, lr 5e-4 constant, training seed 0, last checkpoint.")
 print("Evaluation: robosuite Lift, eval seed 0 (the same starts for both), horizon 200, target p95,")
-print("actions sampled; each policy's runtime follows the rule it was trained with.\n")
+print("actions sampled; each policy's runtime follows the rule it was trained with.")
+print(f"Binary: {build}.\n")
 print("| rule | policy's `prev_action` | success | rate | 95% Wilson | mean return | p95 target |")
 print("|---|---|---|---|---|---|---|")
 for rule in ["episode", "window"]:
