@@ -170,3 +170,24 @@ pub fn checkpoint_path(run: &Path, checkpoint: &str) -> PathBuf {
         other => PathBuf::from(other),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_older_run_config_is_refused_with_what_to_do() {
+        let dir = tempfile::tempdir().unwrap();
+        let old = r#"{"format": "dtpipe-run", "format_version": 1, "method": "dt"}"#;
+        std::fs::write(dir.path().join(CONFIG_FILE), old).unwrap();
+        let e = RunConfig::load(dir.path()).unwrap_err().to_string();
+        assert!(
+            e.contains("dtpipe-run v1 is not dtpipe-run v2") && e.contains("retrain"),
+            "{e}"
+        );
+        let e = RunConfig::load(&dir.path().join("missing"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cannot read"), "{e}");
+    }
+}

@@ -182,3 +182,23 @@ impl Manifest {
         self.returns.overall.percentiles.get(q).copied()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_older_manifest_is_refused_with_what_to_rerun() {
+        let dir = tempfile::tempdir().unwrap();
+        let old = r#"{"format": "dtpipe-dataset", "format_version": 1, "split": {"rule": "x"}}"#;
+        std::fs::write(dir.path().join(MANIFEST_FILE), old).unwrap();
+        let e = format!("{:#}", Manifest::load(dir.path()).unwrap_err());
+        assert!(
+            e.contains("v1 is not dtpipe-dataset v2") && e.contains("rerun `dtpipe preprocess`"),
+            "{e}"
+        );
+        std::fs::write(dir.path().join(MANIFEST_FILE), "{}").unwrap();
+        let e = format!("{:#}", Manifest::load(dir.path()).unwrap_err());
+        assert!(e.contains("is not a dtpipe manifest"), "{e}");
+    }
+}
