@@ -13,6 +13,11 @@ use dtpipe_runtime::{ActionSelection, EpisodeOptions, HeadKind, Policy, TargetRe
 /// A synthetic PH file → windows for K = 3 → a tiny DT trained for a few steps (with a `best`
 /// and a `last` checkpoint).
 fn tiny_run(dir: &Path) -> PathBuf {
+    tiny_run_with_rule(dir, "episode")
+}
+
+/// [`tiny_run`] on windows built under the token rule `rule`.
+fn tiny_run_with_rule(dir: &Path, rule: &str) -> PathBuf {
     let ph = synth(dir, "ph.hdf5", Tier::Ph, 6, 4);
     let data = dir.join("data");
     dtpipe_ok(&[
@@ -23,6 +28,8 @@ fn tiny_run(dir: &Path) -> PathBuf {
         s(&data),
         "--context",
         "3",
+        "--prev-action",
+        rule,
     ]);
     let run = dir.join("run");
     dtpipe_ok(&[
@@ -51,6 +58,39 @@ fn tiny_run(dir: &Path) -> PathBuf {
         "1",
     ]);
     run
+}
+
+/// The token rule chosen at preprocess reaches the policy through the run config, and the
+/// runtime follows the one it finds.
+#[test]
+fn the_window_rule_travels_from_the_dataset_to_the_runtime() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tiny_run_with_rule(tmp.path(), "window");
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["data"]["prev_action"], "window");
+    let output = tmp.path().join("policy.onnx");
+    dtpipe_ok(&["export-onnx", "--run", s(&run), "--output", s(&output)]);
+    let policy = Policy::load(&output).unwrap();
+    assert_eq!(
+        policy.meta().prev_action,
+        dtpipe_runtime::PrevActionRule::Window
+    );
+    let mut ep = policy.episode(EpisodeOptions::default()).unwrap();
+    for t in 0..5 {
+        let obs: Vec<f32> = (0..policy.meta().obs_dim)
+            .map(|i| (i + t) as f32 * 0.01)
+            .collect();
+        policy.act(&mut ep, &obs).unwrap();
+    }
+    // A full context's oldest token carries no previous action under this rule.
+    let a = policy.meta().action_dim;
+    assert!(ep.model_input().prev_action[..a].iter().all(|&x| x == 0.0));
+    assert!(
+        ep.model_input().prev_action[a..2 * a]
+            .iter()
+            .any(|&x| x != 0.0)
+    );
 }
 
 /// The directory's entries, names only, sorted.

@@ -1,6 +1,7 @@
 //! The token contract across stages: every episode of a preprocessed steps table, replayed
-//! step by step through the runtime's episode context, gives model inputs bit-identical to the
-//! `windows/k=K` rows that cover the same steps, for K = 1, 3, 20, under both previous-action
+//! step by step through the runtime's episode context, gives at each step a model input
+//! bit-identical to the valid tokens of the `windows/k=K` row that covers the same steps (the
+//! row starting at the context's oldest step), for K = 1, 3, 20, under both previous-action
 //! rules, on robomimic files through `dtpipe preprocess` and on short episodes (shorter than K).
 
 mod common;

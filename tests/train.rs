@@ -81,7 +81,9 @@ fn train_from_a_toml_file_then_resume_with_more_steps() {
         );
     }
     let e = dtpipe_err(&["train", "--out", s(&run), "--resume", "--preset", "small"]);
-    assert!(e.contains("--preset Small differs"), "{e}");
+    assert!(e.contains("--preset small differs"), "{e}");
+    let e = dtpipe_err(&["train", "--out", s(&run), "--resume", "--steps", "10"]);
+    assert!(e.contains("does not shorten"), "{e}");
     // The same values as the run's are accepted.
     dtpipe_ok(&[
         "train",

@@ -55,10 +55,13 @@ def test_pyarrow_reads_steps_as_a_hive_dataset(dataset):
     for tag, counts in manifest["counts_per_source"].items():
         assert sources.count(tag) == counts["steps"]
     assert table.schema.field("obs").type == pa.list_(pa.field("item", pa.float32(), nullable=False), manifest["obs_dim"])
-    # Training returns (RTG at t = 0 outside `valid`) span the manifest's p0..p100.
+    # Training returns (RTG at t = 0 of the episodes the manifest does not hold out) span the
+    # manifest's p0..p100.
     rtg = table.column("rtg").to_numpy()
     t = table.column("t").to_numpy()
-    train = np.array(["valid" not in keys for keys in table.column("filter_keys").to_pylist()])
+    held_out = {(e["source"], e["episode"]) for e in manifest["split"]["held_out"]}
+    episodes = zip(sources, table.column("episode").to_pylist())
+    train = np.array([key not in held_out for key in episodes])
     returns = rtg[(t == 0) & train]
     percentiles = manifest["returns"]["overall"]["percentiles"]
     assert len(returns) == manifest["returns"]["overall"]["episodes"]
@@ -75,9 +78,15 @@ def test_pyarrow_reads_windows_per_context_length(dataset):
         tokens = np.asarray(table.column("tokens").combine_chunks().flatten()).reshape(-1, k, d)
         pad = np.asarray(table.column("pad_mask").combine_chunks().flatten()).reshape(-1, k)
         assert not pad[:, 0].any(), "the first token of a window is never padding"
-        # The first token's previous action is zero.
+        # Under the default token rule (`episode`) a window that starts an episode has a zero
+        # first previous action; later windows carry the action before them (zero only where
+        # that action was, e.g. a pause).
+        assert manifest["prev_action"] == "episode"
         s, a = manifest["obs_dim"], manifest["action_dim"]
-        assert np.all(tokens[:, 0, s : s + a] == 0)
+        starts = np.asarray(table.column("t").to_numpy()) == 0
+        first = tokens[:, 0, s : s + a]
+        assert np.all(first[starts] == 0)
+        assert np.mean(np.abs(first[~starts]).sum(axis=1) > 0) > 0.5
         for shard in entry["shards"]:
             data = (out / shard["path"]).read_bytes()
             assert len(data) == shard["bytes"]

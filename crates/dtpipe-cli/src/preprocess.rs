@@ -264,6 +264,13 @@ pub fn run(args: Args) -> Result<()> {
         started.elapsed().as_secs_f64()
     );
     let dest = out.commit()?;
+    if manifest.split.valid_episodes == 0 {
+        eprintln!(
+            "warning: no episode is held out for validation ({}): training reports no validation \
+             loss and writes no `best` checkpoint",
+            manifest.split.description
+        );
+    }
     println!(
         "{}: {} episodes ({} successful), {} steps, windows for K = {:?}; return p95 = {:.1}",
         dest.display(),

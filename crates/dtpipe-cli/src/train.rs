@@ -244,6 +244,13 @@ fn default_threads() -> usize {
         .unwrap_or(1)
 }
 
+fn schedule_name(s: Schedule) -> &'static str {
+    match s {
+        Schedule::Constant => "constant",
+        Schedule::Cosine => "cosine",
+    }
+}
+
 /// On `--resume`, every option given (as a flag or in `--config`) must equal the run's own:
 /// a resumed run continues the same schedule bit for bit, and only `--steps` may extend it.
 fn check_resume_flags(args: &Args, file: &FileArgs, saved: &RunConfig) -> Result<()> {
@@ -305,8 +312,8 @@ fn check_resume_flags(args: &Args, file: &FileArgs, saved: &RunConfig) -> Result
             args.schedule
                 .map(Schedule::from)
                 .or(file.schedule)
-                .map(|v| format!("{v:?}")),
-            format!("{:?}", t.schedule),
+                .map(|v| schedule_name(v).to_owned()),
+            schedule_name(t.schedule).to_owned(),
         ),
         (
             "--grad-clip",
@@ -349,7 +356,11 @@ fn check_resume_flags(args: &Args, file: &FileArgs, saved: &RunConfig) -> Result
         ),
         (
             "--device",
-            args.device.clone().or(file.device.clone()),
+            match args.device.as_deref().or(file.device.as_deref()) {
+                // `cuda` is recorded as `cuda:0`: compare what the names mean.
+                Some(name) => Some(dtpipe_train::device_name(parse_device(name)?)),
+                None => None,
+            },
             saved.device.clone(),
         ),
         (
@@ -370,13 +381,23 @@ fn check_resume_flags(args: &Args, file: &FileArgs, saved: &RunConfig) -> Result
         let (d, ff, layers, _) = preset.sizes();
         if (d, ff, layers) != (m.d_model, m.d_ff, m.layers) {
             bail!(
-                "--preset {preset:?} differs from the run's model (d = {}, ff = {}, {} layers); \
-                 only --steps may change on resume",
+                "--preset {} differs from the run's model (d = {}, ff = {}, {} layers); only \
+                 --steps may change on resume",
+                format!("{preset:?}").to_lowercase(),
                 m.d_model,
                 m.d_ff,
                 m.layers
             );
         }
+    }
+    if let Some(steps) = args.steps.or(file.steps)
+        && steps < t.steps
+    {
+        bail!(
+            "--steps {steps} is below the run's {}: --resume extends a run, it does not shorten \
+             it (export an earlier checkpoint instead)",
+            t.steps
+        );
     }
     for (flag, value, theirs) in given {
         if let Some(value) = value
@@ -402,7 +423,7 @@ pub fn run(args: Args) -> Result<()> {
         .context("--out is required (or `out` in --config)")?;
     let saved = if args.resume {
         let saved = RunConfig::load(&out)
-            .with_context(|| format!("--resume: {} is not a run directory", out.display()))?;
+            .with_context(|| format!("--resume: cannot resume {}", out.display()))?;
         check_resume_flags(&args, &file, &saved)
             .with_context(|| format!("--resume {}", out.display()))?;
         Some(saved)
@@ -412,7 +433,17 @@ pub fn run(args: Args) -> Result<()> {
     // A resumed run's dataset is the one its config names (its manifest hash is checked).
     let data = match (args.data.clone().or(file.data.clone()), &saved) {
         (Some(data), _) => data,
-        (None, Some(saved)) => PathBuf::from(&saved.data.dir),
+        (None, Some(saved)) => {
+            let dir = PathBuf::from(&saved.data.dir);
+            if !dir.join(dtpipe_dataset::MANIFEST_FILE).exists() {
+                bail!(
+                    "--resume: the run's dataset `{}` (as it was given when the run started) is \
+                     not found from here; pass --data",
+                    saved.data.dir
+                );
+            }
+            dir
+        }
         (None, None) => bail!("--data is required (or `data` in --config)"),
     };
 

@@ -207,53 +207,68 @@ pub fn build_dataset(
     Ok(manifest)
 }
 
-/// Marks the held-out episodes: those in the `valid` mask if any demo carries it, else a seeded
-/// `valid_fraction` of each source's episodes (at least one of a source with two or more when
-/// the fraction is positive).
+/// Marks the held-out episodes, source by source: a source whose demos carry the `valid` mask
+/// holds out those; a source without it, a seeded `valid_fraction` of its episodes (at least one
+/// of two or more when the fraction is positive). robomimic's files carry the mask; files of
+/// other origins may not, and a combined dataset can hold both.
 fn decide_split(shaped: &mut [Shaped], config: &BuildConfig) -> Split {
-    let masked = shaped.iter().any(|s| s.episode.has_filter_key(VALID_MASK));
-    let (rule, description, valid_fraction) = if masked {
-        for s in shaped.iter_mut() {
-            s.valid = s.episode.has_filter_key(VALID_MASK);
+    let f = config.valid_fraction;
+    let mut by_source: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
+    for (i, s) in shaped.iter().enumerate() {
+        by_source.entry(&s.episode.source).or_default().push(i);
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ SPLIT_SEED_SALT);
+    let (mut masked, mut drawn) = (Vec::new(), Vec::new());
+    let mut chosen = Vec::new();
+    for (source, mut members) in by_source {
+        if members
+            .iter()
+            .any(|&i| shaped[i].episode.has_filter_key(VALID_MASK))
+        {
+            masked.push(source.to_owned());
+            chosen.extend(
+                members
+                    .iter()
+                    .copied()
+                    .filter(|&i| shaped[i].episode.has_filter_key(VALID_MASK)),
+            );
+            continue;
         }
-        (
-            SplitRule::Mask,
-            format!("episodes in the `{VALID_MASK}` mask are held out; all others train"),
-            None,
-        )
-    } else {
-        let f = config.valid_fraction;
-        let mut by_source: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
-        for (i, s) in shaped.iter().enumerate() {
-            by_source.entry(&s.episode.source).or_default().push(i);
-        }
-        let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ SPLIT_SEED_SALT);
-        let mut chosen = Vec::new();
-        for (_, mut members) in by_source {
-            // Input order, then a seeded draw: the split is a function of (inputs, seed).
-            members.sort_by(|&a, &b| shaped[a].episode.name.cmp(&shaped[b].episode.name));
-            members.shuffle(&mut rng);
-            let n = members.len();
-            let take = if f > 0.0 && n >= 2 {
-                ((n as f64 * f).round() as usize).clamp(1, n - 1)
-            } else {
-                0
-            };
-            chosen.extend_from_slice(&members[..take]);
-        }
-        for i in chosen {
-            shaped[i].valid = true;
-        }
-        (
-            SplitRule::Fraction,
-            format!(
-                "no demo is in a `{VALID_MASK}` mask: {:.0}% of each source's episodes, drawn \
-                 with the dataset seed, are held out",
-                f * 100.0
-            ),
-            Some(f),
-        )
+        drawn.push(source.to_owned());
+        // Name order, then a seeded draw: the split is a function of (inputs, seed).
+        members.sort_by(|&a, &b| shaped[a].episode.name.cmp(&shaped[b].episode.name));
+        members.shuffle(&mut rng);
+        let n = members.len();
+        let take = if f > 0.0 && n >= 2 {
+            ((n as f64 * f).round() as usize).clamp(1, n - 1)
+        } else {
+            0
+        };
+        chosen.extend_from_slice(&members[..take]);
+    }
+    for i in chosen {
+        shaped[i].valid = true;
+    }
+    let rule = match (masked.is_empty(), drawn.is_empty()) {
+        (false, true) => SplitRule::Mask,
+        (true, _) => SplitRule::Fraction,
+        (false, false) => SplitRule::MaskAndFraction,
     };
+    let mut parts = Vec::new();
+    if !masked.is_empty() {
+        parts.push(format!(
+            "{}: the episodes in the `{VALID_MASK}` mask",
+            masked.join(", ")
+        ));
+    }
+    if !drawn.is_empty() {
+        parts.push(format!(
+            "{}: {:.0}% of each source's episodes drawn with the dataset seed (no `{VALID_MASK}` \
+             mask)",
+            drawn.join(", "),
+            f * 100.0
+        ));
+    }
     let mut held_out: Vec<EpisodeRef> = shaped
         .iter()
         .filter(|s| s.valid)
@@ -265,8 +280,8 @@ fn decide_split(shaped: &mut [Shaped], config: &BuildConfig) -> Split {
     held_out.sort();
     Split {
         rule,
-        description,
-        valid_fraction,
+        description: format!("held out: {}", parts.join("; ")),
+        valid_fraction: (!drawn.is_empty()).then_some(f),
         train_episodes: shaped.len() - held_out.len(),
         valid_episodes: held_out.len(),
         held_out,
@@ -534,4 +549,79 @@ fn counts(shaped: &[Shaped]) -> (Counts, BTreeMap<String, Counts>) {
         }
     }
     (total, per_source)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episode(source: &str, i: usize, valid: bool) -> Episode {
+        Episode {
+            source: source.into(),
+            name: format!("demo_{i}"),
+            filter_keys: if valid {
+                vec![VALID_MASK.into()]
+            } else {
+                vec![]
+            },
+            obs_dim: 1,
+            action_dim: 1,
+            obs: vec![0.0; 3],
+            actions: vec![0.0; 3],
+            env_rewards: vec![0.0; 3],
+            dones: vec![false; 3],
+        }
+    }
+
+    #[test]
+    fn each_source_uses_its_mask_or_else_the_seeded_fraction() {
+        let episodes: Vec<Episode> = (0..4)
+            .map(|i| episode("ph", i, i == 2))
+            .chain((0..10).map(|i| episode("mg", i, false)))
+            .chain([episode("one", 0, false)])
+            .collect();
+        let config = BuildConfig {
+            contexts: vec![1],
+            obs_keys: vec![("x".into(), 1)],
+            reward: RewardSpec::default(),
+            shard_rows: 8,
+            seed: 5,
+            prev_action: PrevActionRule::Episode,
+            valid_fraction: 0.2,
+        };
+        let split_of = |config: &BuildConfig| {
+            let mut shaped: Vec<Shaped> = episodes
+                .iter()
+                .map(|e| Shaped {
+                    episode: e,
+                    shaped: config.reward.shape(&e.env_rewards, &e.dones),
+                    valid: false,
+                })
+                .collect();
+            decide_split(&mut shaped, config)
+        };
+        let split = split_of(&config);
+        assert_eq!(split.rule, SplitRule::MaskAndFraction);
+        assert_eq!(split.valid_fraction, Some(0.2));
+        let of = |source: &str| -> Vec<&str> {
+            split
+                .held_out
+                .iter()
+                .filter(|e| e.source == source)
+                .map(|e| e.episode.as_str())
+                .collect()
+        };
+        assert_eq!(of("ph"), ["demo_2"], "the mask, not a draw");
+        assert_eq!(of("mg").len(), 2, "20% of 10");
+        assert!(of("one").is_empty(), "a single episode stays in training");
+        assert_eq!(split.train_episodes, 15 - 3);
+        assert!(
+            split
+                .description
+                .contains("ph: the episodes in the `valid` mask")
+        );
+        assert!(split.description.contains("mg, one: 20%"));
+        // The draw is a function of the seed.
+        assert_eq!(split_of(&config).held_out, split.held_out);
+    }
 }

@@ -59,14 +59,16 @@ pub struct InputInfo {
     pub masks: Vec<String>,
 }
 
-/// How the held-out episodes were chosen.
+/// How the held-out episodes were chosen, source by source.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum SplitRule {
-    /// The episodes in robomimic's `valid` mask (some demo carried it).
+    /// Every source's demos carry robomimic's `valid` mask: its episodes are held out.
     Mask,
-    /// No demo carried the mask: a seeded `valid_fraction` of each source's episodes.
+    /// No source's do: a seeded `valid_fraction` of each source's episodes.
     Fraction,
+    /// Some sources carry the mask (theirs are held out), the others are drawn.
+    MaskAndFraction,
 }
 
 /// One episode: its source tag and demo name.
@@ -81,9 +83,10 @@ pub struct EpisodeRef {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Split {
     pub rule: SplitRule,
-    /// The rule in words.
+    /// The rule in words, naming the sources under each part.
     pub description: String,
-    /// The fraction drawn under [`SplitRule::Fraction`] (what `--valid-fraction` asked for).
+    /// The fraction drawn from the sources without the mask (what `--valid-fraction` asked
+    /// for); `None` when every source had the mask.
     pub valid_fraction: Option<f64>,
     pub train_episodes: usize,
     pub valid_episodes: usize,

@@ -5,7 +5,8 @@
 //! The graph computes the trainer's eval-mode forward pass (normalization included, so it takes
 //! raw observations, previous actions and returns-to-go) for symbolic `batch` and `seq ≤ K`, and
 //! outputs the head's parameters at every position. Its metadata carries what a runtime needs:
-//! obs keys and dims, K, head, the training returns' percentiles, reward spec, `env_args`.
+//! obs keys and dims, K, head, the token rule (`prev_action`), the training returns'
+//! percentiles, reward spec, `env_args`.
 //!
 //! This crate does not link libtorch and does not run the graph (that is `dtpipe-runtime`'s
 //! job), except behind the `verify` feature: [`verify`] runs the exported graph in tract against

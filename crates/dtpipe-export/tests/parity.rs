@@ -1,6 +1,6 @@
 //! The exported graph, run by tract (`dtpipe-runtime`), against the trainer's tch model on tiny
 //! trained runs: every head, padded and shorter windows, both GELU forms (opset 17 and 20), an
-//! episode stepped by the runtime against the same windows built by hand, the metadata, and
+//! episode context stepped along the dataset's demos against its own windows, the metadata, and
 //! the export's refusals.
 
 // The trainer tests' toy world, shared rather than copied.

@@ -329,6 +329,8 @@ impl Policy {
             .zip(obs)
             .map(|(ep, o)| ep.push_keeping_dropped(o))
             .collect();
+        // A failed step leaves every episode as it was, its sampling stream included.
+        let rngs: Vec<Rng> = episodes.iter().map(|ep| ep.rng.clone()).collect();
         match self.next_actions(episodes) {
             Ok(actions) => {
                 for (ep, action) in episodes.iter_mut().zip(&actions) {
@@ -337,8 +339,9 @@ impl Policy {
                 Ok(actions)
             }
             Err(e) => {
-                for (ep, d) in episodes.iter_mut().zip(dropped) {
+                for ((ep, d), rng) in episodes.iter_mut().zip(dropped).zip(rngs) {
                     ep.unpush(d);
+                    ep.rng = rng;
                 }
                 Err(e)
             }

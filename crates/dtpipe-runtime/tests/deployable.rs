@@ -1,6 +1,6 @@
 //! The runtime is what a deployment builds: its normal dependency tree (default features) holds
 //! no libtorch, HDF5, Python binding, Parquet or trainer, only tract, serde and the shared
-//! contract crate.
+//! contract crate (with thiserror and serde below it).
 
 use std::process::Command;
 

@@ -21,4 +21,6 @@ pub use dtpipe_core::config::{
 };
 pub use model::{DecisionTransformer, HeadOutput};
 pub use run::RunConfig;
-pub use trainer::{ModelOverrides, TrainOptions, TrainReport, build_model, load_run_model, train};
+pub use trainer::{
+    ModelOverrides, TrainOptions, TrainReport, build_model, device_name, load_run_model, train,
+};

@@ -76,7 +76,8 @@ pub struct TrainReport {
     pub samples_per_s: f64,
 }
 
-fn device_name(device: Device) -> String {
+/// How a run config records its device: `cpu`, `cuda:N`.
+pub fn device_name(device: Device) -> String {
     match device {
         Device::Cpu => "cpu".into(),
         Device::Cuda(i) => format!("cuda:{i}"),
