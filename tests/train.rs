@@ -83,7 +83,7 @@ fn train_from_a_toml_file_then_resume_with_more_steps() {
     let e = dtpipe_err(&["train", "--out", s(&run), "--resume", "--preset", "small"]);
     assert!(e.contains("--preset small differs"), "{e}");
     let e = dtpipe_err(&["train", "--out", s(&run), "--resume", "--steps", "10"]);
-    assert!(e.contains("does not shorten"), "{e}");
+    assert!(e.contains("cannot go back"), "{e}");
     // The same values as the run's are accepted.
     dtpipe_ok(&[
         "train",
@@ -149,17 +149,16 @@ fn ctrl_c_saves_a_checkpoint() {
     assert_eq!(out.status.code(), Some(130), "{stderr}");
     assert!(stderr.contains("--resume"), "{stderr}");
     assert!(run.join("checkpoints/last.safetensors").is_file());
-    let out = dtpipe_ok(&[
-        "train",
-        "--data",
-        s(&data),
-        "--out",
-        s(&run),
-        "--resume",
-        "--steps",
-        "3",
-    ]);
-    assert!(out.contains(s(&run)), "{out}");
+    // It continues from where it stopped, with only --out (and a new length) given.
+    let at: u64 = stderr
+        .split("interrupted at step ")
+        .nth(1)
+        .and_then(|rest| rest.split(':').next())
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no step in {stderr}"));
+    let steps = (at + 2).to_string();
+    let out = dtpipe_ok(&["train", "--out", s(&run), "--resume", "--steps", &steps]);
+    assert!(out.contains(&format!("step {steps}")), "{out}");
 }
 
 #[test]

@@ -390,15 +390,6 @@ fn check_resume_flags(args: &Args, file: &FileArgs, saved: &RunConfig) -> Result
             );
         }
     }
-    if let Some(steps) = args.steps.or(file.steps)
-        && steps < t.steps
-    {
-        bail!(
-            "--steps {steps} is below the run's {}: --resume extends a run, it does not shorten \
-             it (export an earlier checkpoint instead)",
-            t.steps
-        );
-    }
     for (flag, value, theirs) in given {
         if let Some(value) = value
             && value != theirs

@@ -447,6 +447,14 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
         load_model_weights(&mut vs, &tensors, path)?;
         optimizer.load_state(&tensors)?;
         state = load_trainer_state(&tensors, path)?;
+        if train_cfg.steps < state.step {
+            bail!(
+                "--steps {} is below step {}, where the run's last checkpoint is: a resumed run \
+                 cannot go back (export an earlier checkpoint instead)",
+                train_cfg.steps,
+                state.step
+            );
+        }
         tracing::info!("resuming {} at step {}", run.display(), state.step);
     }
     // What a killed earlier run of this directory left (its process is gone).
