@@ -282,6 +282,32 @@ fn an_existing_output_is_refused_and_kept() {
 }
 
 #[test]
+fn synth_refuses_an_existing_file_and_replaces_it_only_with_overwrite() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("ph.hdf5");
+    std::fs::write(&out, "keep me").unwrap();
+    let args = [
+        "synth",
+        "--tier",
+        "ph",
+        "--demos",
+        "2",
+        "--seed",
+        "1",
+        "--output",
+        s(&out),
+    ];
+    let err = dtpipe_err(&args);
+    assert!(
+        err.contains("already exists") && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read_to_string(&out).unwrap(), "keep me");
+    dtpipe_ok(&[&args[..], &["--overwrite"]].concat());
+    assert!(dtpipe_robomimic::RobomimicFile::open(&out).is_ok());
+}
+
+#[test]
 fn unknown_filter_key_and_repeated_tags() {
     let tmp = tempfile::tempdir().unwrap();
     let path = good(tmp.path(), "f.hdf5");
