@@ -244,10 +244,54 @@ fn default_threads() -> usize {
         .unwrap_or(1)
 }
 
-fn schedule_name(s: Schedule) -> &'static str {
-    match s {
-        Schedule::Constant => "constant",
-        Schedule::Cosine => "cosine",
+/// `--weight-decay` for the config key `weight_decay` (the flags are the keys' names).
+fn flag_of(key: &str) -> String {
+    format!("--{}", key.replace('_', "-"))
+}
+
+/// A config value as a flag would spell it (`0.01`, `cosine`).
+fn json_text(v: &serde_json::Value) -> String {
+    match v {
+        serde_json::Value::String(s) => s.clone(),
+        other => other.to_string(),
+    }
+}
+
+/// The schedule the options give, `args` over `file` over `base` (the defaults for a fresh run,
+/// the run's own on resume).
+fn train_config(args: &Args, file: &FileArgs, base: &TrainConfig) -> TrainConfig {
+    let b = base.clone();
+    TrainConfig {
+        steps: args.steps.or(file.steps).unwrap_or(b.steps),
+        batch: args.batch.or(file.batch).unwrap_or(b.batch),
+        lr: args.lr.or(file.lr).unwrap_or(b.lr),
+        weight_decay: args
+            .weight_decay
+            .or(file.weight_decay)
+            .unwrap_or(b.weight_decay),
+        warmup_steps: args
+            .warmup_steps
+            .or(file.warmup_steps)
+            .unwrap_or(b.warmup_steps),
+        schedule: args
+            .schedule
+            .map(Schedule::from)
+            .or(file.schedule)
+            .unwrap_or(b.schedule),
+        grad_clip: args.grad_clip.or(file.grad_clip).unwrap_or(b.grad_clip),
+        seed: args.seed.or(file.seed).unwrap_or(b.seed),
+        log_every: args.log_every.or(file.log_every).unwrap_or(b.log_every),
+        eval_every: args.eval_every.or(file.eval_every).unwrap_or(b.eval_every),
+        checkpoint_every: args
+            .checkpoint_every
+            .or(file.checkpoint_every)
+            .unwrap_or(b.checkpoint_every),
+        shuffle_buffer: args
+            .shuffle_buffer
+            .or(file.shuffle_buffer)
+            .unwrap_or(b.shuffle_buffer),
+        filter_top: args.filter_top.or(file.filter_top).unwrap_or(b.filter_top),
+        ..b
     }
 }
 
@@ -259,9 +303,9 @@ fn check_resume_flags(args: &Args, file: &FileArgs, saved: &RunConfig) -> Result
         bail!("--epochs cannot be given with --resume (extend the run with --steps)");
     }
     let text = |v: &dyn std::fmt::Display| v.to_string();
-    let mut given: Vec<(&str, Option<String>, String)> = vec![
+    let mut given: Vec<(String, Option<String>, String)> = vec![
         (
-            "--method",
+            "--method".into(),
             args.method
                 .map(Method::from)
                 .or(file.method)
@@ -269,7 +313,7 @@ fn check_resume_flags(args: &Args, file: &FileArgs, saved: &RunConfig) -> Result
             saved.method.name().into(),
         ),
         (
-            "--head",
+            "--head".into(),
             args.head
                 .map(HeadKind::from)
                 .or(file.head)
@@ -277,85 +321,22 @@ fn check_resume_flags(args: &Args, file: &FileArgs, saved: &RunConfig) -> Result
             m.head.name().into(),
         ),
         (
-            "--heads",
+            "--heads".into(),
             args.heads.or(file.heads).map(|v| text(&v)),
             text(&m.heads),
         ),
         (
-            "--modes",
+            "--modes".into(),
             args.modes.or(file.modes).map(|v| text(&v)),
             text(&m.modes),
         ),
         (
-            "--dropout",
+            "--dropout".into(),
             args.dropout.or(file.dropout).map(|v| text(&v)),
             text(&m.dropout_embedding),
         ),
         (
-            "--batch",
-            args.batch.or(file.batch).map(|v| text(&v)),
-            text(&t.batch),
-        ),
-        ("--lr", args.lr.or(file.lr).map(|v| text(&v)), text(&t.lr)),
-        (
-            "--weight-decay",
-            args.weight_decay.or(file.weight_decay).map(|v| text(&v)),
-            text(&t.weight_decay),
-        ),
-        (
-            "--warmup-steps",
-            args.warmup_steps.or(file.warmup_steps).map(|v| text(&v)),
-            text(&t.warmup_steps),
-        ),
-        (
-            "--schedule",
-            args.schedule
-                .map(Schedule::from)
-                .or(file.schedule)
-                .map(|v| schedule_name(v).to_owned()),
-            schedule_name(t.schedule).to_owned(),
-        ),
-        (
-            "--grad-clip",
-            args.grad_clip.or(file.grad_clip).map(|v| text(&v)),
-            text(&t.grad_clip),
-        ),
-        (
-            "--seed",
-            args.seed.or(file.seed).map(|v| text(&v)),
-            text(&t.seed),
-        ),
-        (
-            "--log-every",
-            args.log_every.or(file.log_every).map(|v| text(&v)),
-            text(&t.log_every),
-        ),
-        (
-            "--eval-every",
-            args.eval_every.or(file.eval_every).map(|v| text(&v)),
-            text(&t.eval_every),
-        ),
-        (
-            "--checkpoint-every",
-            args.checkpoint_every
-                .or(file.checkpoint_every)
-                .map(|v| text(&v)),
-            text(&t.checkpoint_every),
-        ),
-        (
-            "--shuffle-buffer",
-            args.shuffle_buffer
-                .or(file.shuffle_buffer)
-                .map(|v| text(&v)),
-            text(&t.shuffle_buffer),
-        ),
-        (
-            "--filter-top",
-            args.filter_top.or(file.filter_top).map(|v| text(&v)),
-            text(&t.filter_top),
-        ),
-        (
-            "--device",
+            "--device".into(),
             match args.device.as_deref().or(file.device.as_deref()) {
                 // `cuda` is recorded as `cuda:0`: compare what the names mean.
                 Some(name) => Some(dtpipe_train::device_name(parse_device(name)?)),
@@ -364,15 +345,28 @@ fn check_resume_flags(args: &Args, file: &FileArgs, saved: &RunConfig) -> Result
             saved.device.clone(),
         ),
         (
-            "--threads",
+            "--threads".into(),
             args.threads.or(file.threads).map(|v| text(&v)),
             text(&saved.threads),
         ),
     ];
+    // The schedule: the options given, over the run's own, must give the run's own back (but
+    // for `steps`). The keys of `TrainConfig` are the flags' names.
+    let asked = serde_json::to_value(train_config(args, file, t))?;
+    let theirs = serde_json::to_value(t)?;
+    for (key, value) in asked.as_object().expect("a struct").iter() {
+        if key != "steps" && theirs[key] != *value {
+            given.push((
+                flag_of(key),
+                Some(json_text(value)),
+                json_text(&theirs[key]),
+            ));
+        }
+    }
     // K is the method's own for the baselines; the preset is what fixed the sizes.
     if saved.method == Method::Dt {
         given.push((
-            "--context",
+            "--context".into(),
             args.context.or(file.context).map(|v| text(&v)),
             text(&m.context),
         ));
@@ -438,47 +432,10 @@ pub fn run(args: Args) -> Result<()> {
         (None, None) => bail!("--data is required (or `data` in --config)"),
     };
 
-    let train = if let Some(saved) = &saved {
-        // A resumed run keeps its schedule; only a new --steps extends it.
-        let mut train = saved.train.clone();
-        if let Some(steps) = args.steps.or(file.steps) {
-            train.steps = steps;
-        }
-        train
-    } else {
-        let d = TrainConfig::default();
-        TrainConfig {
-            steps: args.steps.or(file.steps).unwrap_or(d.steps),
-            batch: args.batch.or(file.batch).unwrap_or(d.batch),
-            lr: args.lr.or(file.lr).unwrap_or(d.lr),
-            weight_decay: args
-                .weight_decay
-                .or(file.weight_decay)
-                .unwrap_or(d.weight_decay),
-            warmup_steps: args
-                .warmup_steps
-                .or(file.warmup_steps)
-                .unwrap_or(d.warmup_steps),
-            schedule: args
-                .schedule
-                .map(Schedule::from)
-                .or(file.schedule)
-                .unwrap_or(d.schedule),
-            grad_clip: args.grad_clip.or(file.grad_clip).unwrap_or(d.grad_clip),
-            seed: args.seed.or(file.seed).unwrap_or(d.seed),
-            log_every: args.log_every.or(file.log_every).unwrap_or(d.log_every),
-            eval_every: args.eval_every.or(file.eval_every).unwrap_or(d.eval_every),
-            checkpoint_every: args
-                .checkpoint_every
-                .or(file.checkpoint_every)
-                .unwrap_or(d.checkpoint_every),
-            shuffle_buffer: args
-                .shuffle_buffer
-                .or(file.shuffle_buffer)
-                .unwrap_or(d.shuffle_buffer),
-            filter_top: args.filter_top.or(file.filter_top).unwrap_or(d.filter_top),
-            ..d
-        }
+    let train = match &saved {
+        // A resumed run keeps its schedule (checked above); only a new --steps changes it.
+        Some(saved) => train_config(&args, &file, &saved.train),
+        None => train_config(&args, &file, &TrainConfig::default()),
     };
     let epochs = if args.steps.is_some() {
         None

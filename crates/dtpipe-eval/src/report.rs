@@ -207,7 +207,10 @@ impl Report {
     /// Writes the report as pretty JSON to a temporary name, then renames it to `path`.
     pub fn write(&self, path: &Path) -> Result<()> {
         let text = serde_json::to_string_pretty(self).context("serialising the report")?;
-        write_atomic(path, format!("{text}\n").as_bytes())
+        Ok(dtpipe_core::write_atomic(
+            path,
+            format!("{text}\n").as_bytes(),
+        )?)
     }
 
     pub fn read(path: &Path) -> Result<Self> {
@@ -293,11 +296,6 @@ pub fn policy_json(meta: &PolicyMeta, path: &Path) -> Value {
 /// the report's numbers read like the metadata's and the rows' f32 fields.
 fn shortest(v: f32) -> f64 {
     v.to_string().parse().unwrap_or(f64::from(v))
-}
-
-/// Writes `bytes` to a temporary sibling of `path` and renames it into place.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    Ok(dtpipe_core::write_atomic(path, bytes)?)
 }
 
 #[cfg(test)]
