@@ -227,20 +227,43 @@ impl PolicyMeta {
         self.head.outputs(self.modes, self.action_dim)
     }
 
-    /// The graph's inputs: names and dims after `[batch, seq]`.
-    pub fn inputs(&self) -> [(&'static str, Vec<usize>); 4] {
+    /// The graph's inputs.
+    pub fn inputs(&self) -> [GraphInput; 4] {
         graph_inputs(self.obs_dim, self.action_dim)
     }
 }
 
-/// The graph's inputs for S = `obs_dim` and A = `action_dim`: names and dims after
-/// `[batch, seq]` (`pad_mask`, the only bool input, has none).
-pub fn graph_inputs(obs_dim: usize, action_dim: usize) -> [(&'static str, Vec<usize>); 4] {
+/// A graph input's element type.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ElementType {
+    Float,
+    Bool,
+}
+
+/// One graph input: its name, its dims after `[batch, seq]`, its element type.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct GraphInput {
+    pub name: &'static str,
+    pub dims: Vec<usize>,
+    pub element: ElementType,
+}
+
+/// The graph's inputs for S = `obs_dim` and A = `action_dim`, in [`INPUTS`] order.
+pub fn graph_inputs(obs_dim: usize, action_dim: usize) -> [GraphInput; 4] {
+    let float = |name, dims| GraphInput {
+        name,
+        dims,
+        element: ElementType::Float,
+    };
     [
-        (INPUTS[0], vec![obs_dim]),
-        (INPUTS[1], vec![action_dim]),
-        (INPUTS[2], vec![1]),
-        (INPUTS[3], vec![]),
+        float(INPUTS[0], vec![obs_dim]),
+        float(INPUTS[1], vec![action_dim]),
+        float(INPUTS[2], vec![1]),
+        GraphInput {
+            name: INPUTS[3],
+            dims: vec![],
+            element: ElementType::Bool,
+        },
     ]
 }
 

@@ -16,26 +16,33 @@ pub struct Verified {
     pub bytes: u64,
 }
 
+/// The shard's path, after checking that it exists and has the size the manifest recorded (the
+/// cheap part of [`verify_shards`], which the trainer always does).
+pub fn check_listed(dir: &Path, shard: &Shard) -> Result<std::path::PathBuf> {
+    let path = dir.join(&shard.path);
+    let bytes = std::fs::metadata(&path)
+        .with_context(|| {
+            format!(
+                "{}: listed in the manifest but missing; rerun `dtpipe preprocess`",
+                path.display()
+            )
+        })?
+        .len();
+    if bytes != shard.bytes {
+        bail!(
+            "{}: {bytes} bytes, the manifest says {}: the file changed after `dtpipe \
+             preprocess`; rerun it to rebuild the dataset",
+            path.display(),
+            shard.bytes
+        );
+    }
+    Ok(path)
+}
+
 /// Checks `shards` of the dataset in `dir` (hashed in parallel).
 pub fn verify_shards(dir: &Path, shards: &[&Shard]) -> Result<Verified> {
     shards.par_iter().try_for_each(|shard| {
-        let path = dir.join(&shard.path);
-        let bytes = std::fs::metadata(&path)
-            .with_context(|| {
-                format!(
-                    "{}: listed in the manifest but missing; rerun `dtpipe preprocess`",
-                    path.display()
-                )
-            })?
-            .len();
-        if bytes != shard.bytes {
-            bail!(
-                "{}: {bytes} bytes, the manifest says {}: the file changed after `dtpipe \
-                 preprocess`; rerun it to rebuild the dataset",
-                path.display(),
-                shard.bytes
-            );
-        }
+        let path = check_listed(dir, shard)?;
         let sha = sha256_file(&path).with_context(|| format!("cannot read {}", path.display()))?;
         if sha != shard.sha256 {
             bail!(

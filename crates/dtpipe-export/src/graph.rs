@@ -31,7 +31,7 @@ use anyhow::{Result, bail};
 use tract_onnx::pb;
 use tract_onnx::pb::tensor_proto::DataType;
 
-use dtpipe_core::policy::graph_inputs;
+use dtpipe_core::policy::{ElementType, graph_inputs};
 use dtpipe_core::{HeadKind as Head, RunConfig};
 
 use crate::checkpoint::Checkpoint;
@@ -540,14 +540,12 @@ pub fn build_graph(c: &RunConfig, ckpt: &Checkpoint, opset: i64) -> Result<pb::G
     let fixed = |dims: &[usize]| dims.iter().map(|&n| Dim::Fixed(n)).collect::<Vec<_>>();
     let input = graph_inputs(s, a)
         .iter()
-        .map(|(name, dims)| {
-            // pad_mask, the one input without trailing dims, is the bool one.
-            let dt = if dims.is_empty() {
-                DataType::Bool
-            } else {
-                DataType::Float
+        .map(|i| {
+            let dt = match i.element {
+                ElementType::Float => DataType::Float,
+                ElementType::Bool => DataType::Bool,
             };
-            value_info(name, dt, &with(fixed(dims)))
+            value_info(i.name, dt, &with(fixed(&i.dims)))
         })
         .collect();
     let output = outputs

@@ -3,6 +3,7 @@
 //! `dtpipe export-onnx` writes); this module checks the graph's inputs and outputs against it:
 //! names, element types and fixed dims.
 
+use dtpipe_core::policy::ElementType;
 pub use dtpipe_core::policy::{INPUTS, POLICY_FORMAT, POLICY_FORMAT_VERSION};
 pub use dtpipe_core::{HeadKind, ObsKey, PolicyMeta};
 use tract_onnx::pb;
@@ -36,14 +37,12 @@ fn check_graph(meta: &PolicyMeta, model: &pb::ModelProto) -> Result<()> {
         Graph,
         "graph inputs are {names:?}, the policy contract says {INPUTS:?}"
     );
-    for (info, (_, dims)) in graph.input.iter().zip(meta.inputs()) {
-        // pad_mask, the one input without trailing dims, is the bool one.
-        let dt = if dims.is_empty() {
-            DataType::Bool
-        } else {
-            DataType::Float
+    for (info, input) in graph.input.iter().zip(meta.inputs()) {
+        let dt = match input.element {
+            ElementType::Float => DataType::Float,
+            ElementType::Bool => DataType::Bool,
         };
-        check_value(info, dt, &with_batch_seq(&dims))?;
+        check_value(info, dt, &with_batch_seq(&input.dims))?;
     }
     let outputs: Vec<&str> = graph.output.iter().map(|o| o.name.as_str()).collect();
     let expected = meta.outputs();

@@ -120,18 +120,7 @@ impl DataPlan {
         let mut groups = Vec::new();
         let mut keys = Vec::new();
         for shard in &table.shards {
-            let path = dir.join(&shard.path);
-            let bytes = std::fs::metadata(&path)
-                .with_context(|| format!("{}: listed in the manifest but missing", path.display()))?
-                .len();
-            if bytes != shard.bytes {
-                bail!(
-                    "{}: {bytes} bytes, the manifest says {} (the dataset changed after \
-                     preprocess?)",
-                    path.display(),
-                    shard.bytes
-                );
-            }
+            let path = dtpipe_dataset::verify::check_listed(dir, shard)?;
             let rows = row_group_rows(&path)?;
             let total: usize = rows.iter().sum();
             if total as u64 != shard.rows {
