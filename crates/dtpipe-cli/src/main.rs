@@ -3,6 +3,7 @@
 
 mod collect;
 mod eval;
+mod experiment;
 mod export;
 mod inspect;
 mod preprocess;
@@ -20,7 +21,7 @@ use dtpipe_core::Tier;
     version,
     about = "Return-conditioned imitation learning on robot demonstrations"
 )]
-struct Cli {
+pub struct Cli {
     #[command(subcommand)]
     command: Command,
 }
@@ -44,6 +45,9 @@ enum Command {
     /// Run an exported policy (or the scripted controllers) in robosuite on N envs at once and
     /// write a report with the success rate and its 95% interval.
     Eval(eval::Args),
+    /// Run a declarative experiment (pipelines/*.toml): every stage for every method and seed,
+    /// skipping what is done, then results/<name>/ with the table and figures.
+    Experiment(experiment::Args),
 }
 
 /// A quality tier on the command line (`--tier ph|mh|mg`).
@@ -94,6 +98,7 @@ fn main() -> ExitCode {
         Command::Train(args) => train::run(*args),
         Command::ExportOnnx(args) => export::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Experiment(args) => experiment::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -85,6 +85,10 @@ pub struct Args {
     /// Save the `last` checkpoint every N steps [default: 1000].
     #[arg(long)]
     checkpoint_every: Option<u64>,
+    /// Also keep a checkpoint `step-N` at every multiple N of this, for learning curves
+    /// (`--checkpoint step-N` at export); 0 keeps none [default: 0].
+    #[arg(long)]
+    keep_every: Option<u64>,
     /// Rows in the loader's shuffle buffer [default: 32768].
     #[arg(long)]
     shuffle_buffer: Option<usize>,
@@ -142,6 +146,8 @@ struct FileArgs {
     eval_every: Option<u64>,
     #[serde(alias = "checkpoint_every")]
     checkpoint_every: Option<u64>,
+    #[serde(alias = "keep_every")]
+    keep_every: Option<u64>,
     #[serde(alias = "shuffle_buffer")]
     shuffle_buffer: Option<usize>,
     #[serde(alias = "filter_top")]
@@ -286,6 +292,7 @@ fn train_config(args: &Args, file: &FileArgs, base: &TrainConfig) -> TrainConfig
             .checkpoint_every
             .or(file.checkpoint_every)
             .unwrap_or(b.checkpoint_every),
+        keep_every: args.keep_every.or(file.keep_every).unwrap_or(b.keep_every),
         shuffle_buffer: args
             .shuffle_buffer
             .or(file.shuffle_buffer)
@@ -566,6 +573,7 @@ mod tests {
             ("--log-every", d.log_every.to_string()),
             ("--eval-every", d.eval_every.to_string()),
             ("--checkpoint-every", d.checkpoint_every.to_string()),
+            ("--keep-every", d.keep_every.to_string()),
             ("--shuffle-buffer", d.shuffle_buffer.to_string()),
             ("--filter-top", d.filter_top.to_string()),
         ] {

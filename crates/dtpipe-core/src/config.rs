@@ -308,6 +308,10 @@ pub struct TrainConfig {
     pub eval_every: u64,
     /// Checkpoint `last` every this many steps (and at the end).
     pub checkpoint_every: u64,
+    /// Also keep a checkpoint `step-N` at every multiple N of this (0: none), for learning
+    /// curves from rollouts (`dtpipe experiment`).
+    #[serde(default)]
+    pub keep_every: u64,
     /// Rows held in the shuffle buffer (rounded up to whole Parquet row groups).
     pub shuffle_buffer: usize,
     /// Batches prepared ahead by the loader thread.
@@ -335,6 +339,7 @@ impl Default for TrainConfig {
             log_every: 10,
             eval_every: 500,
             checkpoint_every: 1000,
+            keep_every: 0,
             shuffle_buffer: 32_768,
             prefetch: 4,
             max_valid_windows: 8192,

@@ -7,6 +7,7 @@
 //! <run>/config.json                    RunConfig: rebuilds the model; names the data it came from
 //! <run>/checkpoints/last.safetensors   weights + AdamW moments + trainer state, every N steps
 //! <run>/checkpoints/best.safetensors   the same, at the best validation loss so far
+//! <run>/checkpoints/step-N.safetensors the same, kept at every `keep_every` steps (if set)
 //! <run>/metrics.jsonl                  one JSON object per logged step
 //! <run>/loss.png                       training and validation loss
 //! ```
@@ -32,6 +33,27 @@ pub const CHECKPOINT_DIR: &str = "checkpoints";
 pub const MODEL_PREFIX: &str = "model.";
 /// The trainer's step counter inside a checkpoint (i64).
 pub const STEP_TENSOR: &str = "trainer.step";
+
+/// The name of the checkpoint kept at `step` (`--keep-every`), as `checkpoint_path` takes it.
+pub fn kept_checkpoint(step: u64) -> String {
+    format!("step-{step}")
+}
+
+/// One line of `metrics.jsonl`: the trainer writes it, `dtpipe experiment` reads it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MetricsRow {
+    pub step: u64,
+    /// Mean training loss over the steps since the previous line.
+    pub train_loss: f64,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub val_loss: Option<f64>,
+    pub lr: f64,
+    /// Mean gradient norm (before clipping) since the previous line.
+    pub grad_norm: f64,
+    pub samples_per_s: f64,
+    /// Share of wall time spent waiting for the data loader since the previous line.
+    pub data_wait: f64,
+}
 
 /// One observation key and where it sits in the concatenated obs vector.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -161,13 +183,16 @@ impl RunConfig {
     }
 }
 
-/// `best`, `last` (the run's checkpoints) or a path to a safetensors file.
+/// `best`, `last`, `step-N` (the run's checkpoints) or a path to a safetensors file.
 pub fn checkpoint_path(run: &Path, checkpoint: &str) -> PathBuf {
-    match checkpoint {
-        "best" | "last" => run
-            .join(CHECKPOINT_DIR)
-            .join(format!("{checkpoint}.safetensors")),
-        other => PathBuf::from(other),
+    let kept = checkpoint
+        .strip_prefix("step-")
+        .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()));
+    if matches!(checkpoint, "best" | "last") || kept {
+        run.join(CHECKPOINT_DIR)
+            .join(format!("{checkpoint}.safetensors"))
+    } else {
+        PathBuf::from(checkpoint)
     }
 }
 

@@ -11,11 +11,10 @@ use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 pub use dtpipe_core::run::{
-    CHECKPOINT_DIR, CONFIG_FILE, DataInfo, METRICS_FILE, MODEL_PREFIX, PLOT_FILE, RUN_FORMAT,
-    RUN_FORMAT_VERSION, RunConfig, STEP_TENSOR, checkpoint_path,
+    CHECKPOINT_DIR, CONFIG_FILE, DataInfo, METRICS_FILE, MODEL_PREFIX, MetricsRow, PLOT_FILE,
+    RUN_FORMAT, RUN_FORMAT_VERSION, RunConfig, STEP_TENSOR, checkpoint_path, kept_checkpoint,
 };
 use dtpipe_core::{replace_atomically, write_atomic};
-use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor, nn};
 
 use crate::optim::AdamW;
@@ -108,22 +107,6 @@ pub fn load_trainer_state(tensors: &HashMap<String, Tensor>, path: &Path) -> Res
             .to_kind(Kind::Double)
             .double_value(&[0]),
     })
-}
-
-/// One line of `metrics.jsonl`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct MetricsRow {
-    pub step: u64,
-    /// Mean training loss over the steps since the previous line.
-    pub train_loss: f64,
-    #[serde(skip_serializing_if = "Option::is_none", default)]
-    pub val_loss: Option<f64>,
-    pub lr: f64,
-    /// Mean gradient norm (before clipping) since the previous line.
-    pub grad_norm: f64,
-    pub samples_per_s: f64,
-    /// Share of wall time spent waiting for the data loader since the previous line.
-    pub data_wait: f64,
 }
 
 pub fn read_metrics(run: &Path) -> Result<Vec<MetricsRow>> {

@@ -17,8 +17,8 @@ use crate::optim::AdamW;
 use crate::plot::plot_losses;
 use crate::run::{
     CHECKPOINT_DIR, CONFIG_FILE, DataInfo, MetricsLog, MetricsRow, PLOT_FILE, RUN_FORMAT,
-    RUN_FORMAT_VERSION, RunConfig, TrainerState, checkpoint_path, load_model_weights,
-    load_trainer_state, read_checkpoint, read_metrics, save_checkpoint,
+    RUN_FORMAT_VERSION, RunConfig, TrainerState, checkpoint_path, kept_checkpoint,
+    load_model_weights, load_trainer_state, read_checkpoint, read_metrics, save_checkpoint,
 };
 use dtpipe_core::config::{
     HeadKind, Method, ModelConfig, Normalization, Preset, TrainConfig, input_mask,
@@ -586,6 +586,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
                 row.samples_per_s
             ));
             interval = Interval::default();
+        }
+        if train_cfg.keep_every > 0 && state.step.is_multiple_of(train_cfg.keep_every) {
+            let kept = checkpoint_path(run, &kept_checkpoint(state.step));
+            save_checkpoint(&kept, &vs, &optimizer, state)?;
         }
         if state.step.is_multiple_of(train_cfg.checkpoint_every) || end {
             save_checkpoint(&checkpoint_path(run, "last"), &vs, &optimizer, state)?;

@@ -1,0 +1,129 @@
+//! `dtpipe experiment FILE.toml`: the file → `dtpipe_experiment::Plan`, every stage line checked
+//! against this CLI's own flags before anything runs, then each stage run as a child `dtpipe`
+//! process (the line printed is the line run).
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, Result, bail};
+use clap::Parser;
+use dtpipe_experiment::plan::Invocation;
+use dtpipe_experiment::runner::Outcome;
+use dtpipe_experiment::{Executor, Experiment, Plan, RunOptions};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The experiment file (pipelines/*.toml).
+    file: PathBuf,
+    /// Print every stage, whether it is done, and the estimated CPU time of what is left.
+    #[arg(long)]
+    dry_run: bool,
+    /// Work directory for stage outputs [default: the file's `work`, else
+    /// out/experiments/<name>].
+    #[arg(long)]
+    work: Option<PathBuf>,
+    /// Results directory [default: the file's `results`, else results/<name>].
+    #[arg(long)]
+    results: Option<PathBuf>,
+}
+
+/// Runs each stage as `dtpipe <args>` (this same executable).
+struct ChildProcesses {
+    exe: PathBuf,
+    stop: Arc<AtomicBool>,
+}
+
+impl Executor for ChildProcesses {
+    fn run(&mut self, _what: &str, invocation: &Invocation) -> Result<bool> {
+        if self.stop.load(Ordering::SeqCst) {
+            return Ok(false);
+        }
+        let status = Command::new(&self.exe)
+            .args(&invocation.args)
+            .status()
+            .with_context(|| format!("cannot start {}", self.exe.display()))?;
+        // A child stopped by Ctrl-C saved what it had (training: a checkpoint) and exits 130.
+        if status.code() == Some(130) || self.stop.load(Ordering::SeqCst) {
+            return Ok(false);
+        }
+        if !status.success() {
+            bail!("exited with {status}");
+        }
+        Ok(true)
+    }
+}
+
+/// Every stage line must parse as this CLI's own: a typo in the file is found before hours of
+/// earlier stages run, and the flags are listed in one place (the subcommands).
+fn check_lines(plan: &Plan) -> Result<()> {
+    let mut lines: Vec<&Invocation> = Vec::new();
+    lines.extend(plan.sources.iter().filter_map(|s| s.collect.as_ref()));
+    lines.extend(plan.datasets.iter().map(|d| &d.invocation));
+    lines.extend(plan.runs.iter().map(|r| &r.invocation));
+    for inv in lines {
+        crate::Cli::try_parse_from(std::iter::once("dtpipe".to_string()).chain(inv.args.clone()))
+            .map_err(|e| anyhow::anyhow!("{}", e.render()))
+            .with_context(|| format!("`{}` is not a valid stage", inv.display()))?;
+    }
+    Ok(())
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let mut experiment = Experiment::load(&args.file)?;
+    if args.work.is_some() {
+        experiment.work = args.work.clone();
+    }
+    if args.results.is_some() {
+        experiment.results = args.results.clone();
+    }
+    let plan = Plan::new(experiment).with_context(|| format!("{}", args.file.display()))?;
+    check_lines(&plan).with_context(|| format!("{}", args.file.display()))?;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        // The children get the same Ctrl-C and stop cleanly; this process only stops starting
+        // new stages.
+        ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst))
+            .context("cannot install the Ctrl-C handler")?;
+    }
+    let mut exec = ChildProcesses {
+        exe: std::env::current_exe().context("cannot find the dtpipe executable")?,
+        stop,
+    };
+    let opts = RunOptions {
+        dry_run: args.dry_run,
+        command: format!("dtpipe experiment {}", args.file.display()),
+    };
+    let mut log = |line: &str| eprintln!("{line}");
+    let (outcome, results) = dtpipe_experiment::run(&plan, &mut exec, &opts, &mut log)?;
+    let dir = plan.experiment.results_dir();
+    match outcome {
+        Outcome::Planned => {}
+        Outcome::Complete => {
+            let complete = results.as_ref().is_some_and(|r| r.complete);
+            println!(
+                "{}: {} ({})",
+                plan.experiment.name,
+                if complete {
+                    "complete"
+                } else {
+                    "done what could be done"
+                },
+                dir.join("results.md").display()
+            );
+        }
+        Outcome::Interrupted => {
+            eprintln!(
+                "interrupted: finished stages are kept and {} shows them; rerun `dtpipe \
+                 experiment {}` to continue",
+                dir.join("results.md").display(),
+                args.file.display()
+            );
+            std::process::exit(130);
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,727 @@
+//! What an experiment's outputs say together: per run its learning curve (rollout success at
+//! each kept checkpoint, beside the validation loss) and three numbers on fresh starts (the
+//! checkpoint the curve chose, the last, the best-validation one); per method the first of
+//! them pooled over seeds, with its interval; the sweep. Written as `results.md`,
+//! `results.json` and figures, from whatever is finished (a row still running says so).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use dtpipe_core::MetricsRow;
+use dtpipe_eval::stats::{Z95, wilson_interval};
+use serde::{Deserialize, Serialize};
+
+use crate::plan::{Plan, RunPlan};
+use crate::runner::{
+    Timings, TrainState, curve_points, final_checkpoints, read_report, train_state,
+};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Rate {
+    pub successes: usize,
+    pub episodes: usize,
+    pub rate: f64,
+    pub ci95: [f64; 2],
+}
+
+impl Rate {
+    pub fn new(successes: usize, episodes: usize) -> Self {
+        Self {
+            successes,
+            episodes,
+            rate: if episodes == 0 {
+                0.0
+            } else {
+                successes as f64 / episodes as f64
+            },
+            ci95: wilson_interval(successes, episodes, Z95),
+        }
+    }
+
+    /// `81/100 · 81.0% [72.2, 87.5]`
+    fn text(&self) -> String {
+        format!(
+            "{}/{} · {:.1}% [{:.1}, {:.1}]",
+            self.successes,
+            self.episodes,
+            100.0 * self.rate,
+            100.0 * self.ci95[0],
+            100.0 * self.ci95[1]
+        )
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CurvePoint {
+    pub step: u64,
+    pub success: Rate,
+    /// The validation loss logged at this step (or the latest before it).
+    pub val_loss: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Evaluated {
+    /// `best rollout`, `last` or `best validation`.
+    pub checkpoint: String,
+    pub step: u64,
+    pub success: Rate,
+    pub mean_return: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SeedResult {
+    pub seed: u64,
+    pub run: String,
+    pub steps: u64,
+    pub trained: bool,
+    pub curve: Vec<CurvePoint>,
+    pub finals: Vec<Evaluated>,
+}
+
+impl SeedResult {
+    pub fn final_of(&self, checkpoint: &str) -> Option<&Evaluated> {
+        self.finals.iter().find(|e| e.checkpoint == checkpoint)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MethodResult {
+    pub name: String,
+    /// The seed paper's success rate for this row, in percent.
+    pub paper: Option<f64>,
+    pub data: Vec<String>,
+    /// What `dtpipe train` was told (besides data, out, seed, keep-every).
+    pub flags: serde_json::Value,
+    pub seeds: Vec<SeedResult>,
+    /// The chosen checkpoints' fresh episodes, pooled over the seeds that have them.
+    pub selected: Option<Rate>,
+    pub selected_seeds: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SourceResult {
+    pub tag: String,
+    pub file: String,
+    pub episodes: usize,
+    pub successful: usize,
+    pub steps: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepRow {
+    pub target: String,
+    pub target_rtg: Option<f32>,
+    pub success: Rate,
+    pub mean_return: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepResult {
+    pub method: String,
+    pub run: String,
+    pub step: u64,
+    pub rows: Vec<SweepRow>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExperimentResults {
+    pub name: String,
+    pub description: String,
+    pub sources: Vec<SourceResult>,
+    pub curve: serde_json::Value,
+    pub eval: serde_json::Value,
+    pub methods: Vec<MethodResult>,
+    pub sweep: Option<SweepResult>,
+    /// Every stage done.
+    pub complete: bool,
+    /// Seconds per run: training (all sittings) and its evaluations. Not part of the result.
+    pub wall_s: BTreeMap<String, [f64; 2]>,
+}
+
+fn val_loss_at(rows: &[MetricsRow], step: u64) -> Option<f64> {
+    rows.iter()
+        .filter(|r| r.step <= step)
+        .filter_map(|r| r.val_loss)
+        .next_back()
+}
+
+fn read_metrics(run: &Path) -> Result<Vec<MetricsRow>> {
+    let path = run.join(dtpipe_core::run::METRICS_FILE);
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str(l).with_context(|| format!("{}: bad line", path.display())))
+        .collect()
+}
+
+fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedResult, [f64; 2])> {
+    let trained = train_state(run)? == TrainState::Done;
+    let metrics = read_metrics(&run.dir)?;
+    let mut eval_s = 0.0;
+    let curve_settings = plan.curve_settings();
+    let mut curve = Vec::new();
+    for (step, r) in curve_points(plan, run)? {
+        if let Some((successes, finished)) = r {
+            curve.push(CurvePoint {
+                step,
+                success: Rate::new(successes, finished),
+                val_loss: val_loss_at(&metrics, step),
+            });
+            eval_s += timings
+                .get(&plan.report_path(run, step, &curve_settings))
+                .unwrap_or(0.0);
+        }
+    }
+    let mut finals = Vec::new();
+    let settings = plan.final_settings();
+    if trained {
+        for (step, _, label) in final_checkpoints(plan, run)? {
+            let path = plan.report_path(run, step, &settings);
+            if let Some(report) = read_report(&path)? {
+                let r = &report.results[0];
+                finals.push(Evaluated {
+                    checkpoint: label.into(),
+                    step,
+                    success: Rate::new(r.successes, r.finished),
+                    mean_return: r.mean_return,
+                });
+                eval_s += timings.get(&path).unwrap_or(0.0);
+            }
+        }
+    }
+    let train_s = timings
+        .get(&run.dir.join(dtpipe_core::run::CONFIG_FILE))
+        .unwrap_or(0.0);
+    Ok((
+        SeedResult {
+            seed: run.seed,
+            run: run.name.clone(),
+            steps: run.steps,
+            trained,
+            curve,
+            finals,
+        },
+        [train_s, eval_s],
+    ))
+}
+
+/// Reads what is finished of `plan` into one table.
+pub fn gather(plan: &Plan, timings: &Timings) -> Result<ExperimentResults> {
+    let e = &plan.experiment;
+    let mut sources = Vec::new();
+    for s in &plan.sources {
+        // The counts of the first dataset that holds the source.
+        let Some(d) = plan.datasets.iter().find(|d| d.tags.contains(&s.tag)) else {
+            continue;
+        };
+        if !d.dir.join(dtpipe_dataset::MANIFEST_FILE).exists() {
+            continue;
+        }
+        let manifest = dtpipe_dataset::Manifest::load(&d.dir)?;
+        if let Some(c) = manifest.counts_per_source.get(&s.tag) {
+            sources.push(SourceResult {
+                tag: s.tag.clone(),
+                file: s
+                    .collect
+                    .as_ref()
+                    .map(|inv| inv.display())
+                    .unwrap_or_else(|| s.file.display().to_string()),
+                episodes: c.episodes,
+                successful: c.successful_episodes,
+                steps: c.steps,
+            });
+        }
+    }
+    let mut methods: Vec<MethodResult> = Vec::new();
+    let mut wall_s = BTreeMap::new();
+    let mut complete = true;
+    for spec in &e.method {
+        let mut row: Option<MethodResult> = None;
+        for run in plan.runs.iter().filter(|r| r.method == spec.name) {
+            let (seed, wall) = seed_result(plan, run, timings)?;
+            wall_s.insert(run.name.clone(), wall);
+            complete &= seed.final_of("best rollout").is_some();
+            row.get_or_insert_with(|| MethodResult {
+                name: spec.name.clone(),
+                paper: spec.paper,
+                data: plan.datasets[run.dataset].tags.clone(),
+                flags: serde_json::to_value(&run.flags).expect("TOML values are JSON values"),
+                seeds: Vec::new(),
+                selected: None,
+                selected_seeds: 0,
+            })
+            .seeds
+            .push(seed);
+        }
+        methods.extend(row);
+    }
+    for m in &mut methods {
+        let chosen: Vec<&Evaluated> = m
+            .seeds
+            .iter()
+            .filter_map(|s| s.final_of("best rollout"))
+            .collect();
+        if !chosen.is_empty() {
+            let successes = chosen.iter().map(|c| c.success.successes).sum();
+            let episodes = chosen.iter().map(|c| c.success.episodes).sum();
+            m.selected = Some(Rate::new(successes, episodes));
+            m.selected_seeds = chosen.len();
+        }
+    }
+    let mut results = ExperimentResults {
+        name: e.name.clone(),
+        description: e.description.clone(),
+        sources,
+        curve: serde_json::to_value(serde_json::json!({
+            "every": e.curve.every, "episodes": e.curve.episodes, "seed": e.curve.seed,
+        }))?,
+        eval: serde_json::json!({
+            "episodes": e.eval.episodes, "seed": e.eval.seed, "horizon": e.eval.horizon,
+            "target_rtg": e.eval.target_rtg,
+        }),
+        methods,
+        sweep: None,
+        complete,
+        wall_s,
+    };
+    if let (Some(settings), Some((run, step))) =
+        (plan.sweep_settings(), sweep_choice(plan, &results))
+    {
+        let path = plan.report_path(run, step, &settings);
+        match read_report(&path)? {
+            Some(report) => {
+                results.sweep = Some(SweepResult {
+                    method: run.method.clone(),
+                    run: run.name.clone(),
+                    step,
+                    rows: report
+                        .results
+                        .iter()
+                        .map(|r| SweepRow {
+                            target: r.target.clone(),
+                            target_rtg: r.target_rtg,
+                            success: Rate::new(r.successes, r.finished),
+                            mean_return: r.mean_return,
+                        })
+                        .collect(),
+                });
+            }
+            None => results.complete = false,
+        }
+    }
+    Ok(results)
+}
+
+/// The run and step the sweep evaluates: the named method's (else the DT row with the best
+/// pooled final success) first seed, at the checkpoint its curve chose; once that is known.
+pub fn sweep_choice<'p>(plan: &'p Plan, results: &ExperimentResults) -> Option<(&'p RunPlan, u64)> {
+    let sweep = plan.experiment.sweep.as_ref()?;
+    let method = match &sweep.method {
+        Some(m) => results.methods.iter().find(|r| &r.name == m)?,
+        None => {
+            results
+                .methods
+                .iter()
+                .filter(|m| plan.runs.iter().any(|r| r.method == m.name && r.is_dt))
+                .filter_map(|m| m.selected.as_ref().map(|s| (s.rate, m)))
+                .max_by(|a, b| a.0.total_cmp(&b.0))?
+                .1
+        }
+    };
+    let seed = method.seeds.first()?;
+    let step = seed.final_of("best rollout")?.step;
+    let run = plan.runs.iter().find(|r| r.name == seed.run)?;
+    Some((run, step))
+}
+
+fn flag_text(flags: &serde_json::Value, key: &str) -> Option<String> {
+    flags.get(key).map(|v| match v {
+        serde_json::Value::String(s) => s.clone(),
+        other => other.to_string(),
+    })
+}
+
+fn minutes(s: f64) -> String {
+    if s <= 0.0 {
+        "–".into()
+    } else {
+        format!("{:.0} min", s / 60.0)
+    }
+}
+
+impl ExperimentResults {
+    /// `results.md`.
+    pub fn markdown(&self, plan: &Plan, command: &str) -> String {
+        let e = &plan.experiment;
+        let mut md = format!("# {}\n\n", self.name);
+        if !self.description.is_empty() {
+            md.push_str(&format!("{}\n\n", self.description.trim()));
+        }
+        md.push_str(&format!(
+            "Made by `{command}` (every stage's command line is printed as it runs; \
+             `--dry-run` lists them). {}\n\n",
+            if self.complete {
+                "Every stage is done."
+            } else {
+                "**Not every stage is done yet**: rows without numbers are still to run; rerun \
+                 the command to continue."
+            }
+        ));
+        md.push_str("## Data\n\n| source | made by | episodes | successful | steps |\n|---|---|---:|---:|---:|\n");
+        for s in &self.sources {
+            md.push_str(&format!(
+                "| {} | `{}` | {} | {} | {} |\n",
+                s.tag, s.file, s.episodes, s.successful, s.steps
+            ));
+        }
+        let ev = &e.eval;
+        md.push_str(&format!(
+            "\n## Results\n\n**ours**: success on {} fresh episodes per training seed (eval seed \
+             {}, horizon {}, target return {}, actions sampled) of the checkpoint each run's \
+             learning curve chose (most successes over {} episodes on other starts, eval seed \
+             {}, every {} steps); seeds pooled, 95% Wilson interval. **last** and **best val**: \
+             the same fresh episodes on the run's last checkpoint and on its best-validation-loss \
+             checkpoint (first seed). The seed paper's column is its reported success rate.\n\n",
+            ev.episodes,
+            ev.seed,
+            ev.horizon,
+            ev.target_rtg,
+            e.curve.episodes,
+            e.curve.seed,
+            e.curve.every
+        ));
+        md.push_str("| method | seed paper | ours | seeds | per seed | last | best val | schedule | train wall (per seed) |\n|---|---:|---|---:|---|---|---|---|---:|\n");
+        for m in &self.methods {
+            let per_seed: Vec<String> = m
+                .seeds
+                .iter()
+                .filter_map(|s| {
+                    s.final_of("best rollout")
+                        .map(|f| format!("{:.0}%", 100.0 * f.success.rate))
+                })
+                .collect();
+            let first = m.seeds.first();
+            let other = |label: &str| {
+                first
+                    .and_then(|s| s.final_of(label))
+                    .map(|f| format!("{:.1}% (step {})", 100.0 * f.success.rate, f.step))
+                    .unwrap_or_else(|| "–".into())
+            };
+            let schedule = format!(
+                "{} steps, batch {}, warmup {}, {}",
+                first.map_or(0, |s| s.steps),
+                flag_text(&m.flags, "batch").unwrap_or_else(|| "256".into()),
+                flag_text(&m.flags, "warmup-steps").unwrap_or_else(|| "2000".into()),
+                flag_text(&m.flags, "preset").unwrap_or_else(|| "small".into()),
+            );
+            let walls: Vec<f64> = m
+                .seeds
+                .iter()
+                .filter_map(|s| self.wall_s.get(&s.run).map(|w| w[0]))
+                .filter(|w| *w > 0.0)
+                .collect();
+            let wall = if walls.is_empty() {
+                "–".into()
+            } else {
+                minutes(walls.iter().sum::<f64>() / walls.len() as f64)
+            };
+            md.push_str(&format!(
+                "| {} | {} | {} | {}/{} | {} | {} | {} | {} | {} |\n",
+                m.name,
+                m.paper
+                    .map(|p| format!("{p:.0}%"))
+                    .unwrap_or_else(|| "–".into()),
+                m.selected
+                    .as_ref()
+                    .map(Rate::text)
+                    .unwrap_or_else(|| "pending".into()),
+                m.selected_seeds,
+                m.seeds.len(),
+                if per_seed.is_empty() {
+                    "–".into()
+                } else {
+                    per_seed.join(", ")
+                },
+                other("last"),
+                other("best validation"),
+                schedule,
+                wall
+            ));
+        }
+        md.push_str("\n![final success](final.png)\n\n## Runs\n\n| method | seed | run | trained | chosen step | best rollout | last | best val | eval wall |\n|---|---:|---|---|---:|---|---|---|---:|\n");
+        for m in &self.methods {
+            for s in &m.seeds {
+                let f = |label: &str| {
+                    s.final_of(label)
+                        .map(|f| format!("{} (step {})", f.success.text(), f.step))
+                        .unwrap_or_else(|| "–".into())
+                };
+                md.push_str(&format!(
+                    "| {} | {} | `{}` | {} | {} | {} | {} | {} | {} |\n",
+                    m.name,
+                    s.seed,
+                    s.run,
+                    if s.trained { "yes" } else { "no" },
+                    s.final_of("best rollout")
+                        .map(|f| f.step.to_string())
+                        .unwrap_or_else(|| "–".into()),
+                    f("best rollout"),
+                    f("last"),
+                    f("best validation"),
+                    minutes(self.wall_s.get(&s.run).map_or(0.0, |w| w[1]))
+                ));
+            }
+        }
+        md.push_str(&format!(
+            "\n## Learning curves\n\nRollout success at each kept checkpoint ({} episodes per \
+             point and seed, eval seed {}; seeds pooled), and the validation loss logged there \
+             (first seed).\n\n![learning curves](curves.png)\n\n",
+            e.curve.episodes, e.curve.seed
+        ));
+        let steps: std::collections::BTreeSet<u64> = self
+            .methods
+            .iter()
+            .flat_map(|m| m.seeds.iter().flat_map(|s| s.curve.iter().map(|p| p.step)))
+            .collect();
+        md.push_str("| step |");
+        for m in &self.methods {
+            md.push_str(&format!(" {} |", m.name));
+        }
+        md.push_str("\n|---:|");
+        md.push_str(&"---|".repeat(self.methods.len()));
+        md.push('\n');
+        for step in steps {
+            md.push_str(&format!("| {step} |"));
+            for m in &self.methods {
+                let (k, n) = pooled_at(m, step);
+                let val = m
+                    .seeds
+                    .first()
+                    .and_then(|s| s.curve.iter().find(|p| p.step == step))
+                    .and_then(|p| p.val_loss);
+                if n == 0 {
+                    md.push_str(" |");
+                } else {
+                    md.push_str(&format!(
+                        " {:.0}% ({k}/{n}){} |",
+                        100.0 * k as f64 / n as f64,
+                        val.map(|v| format!(", val {v:.3}")).unwrap_or_default()
+                    ));
+                }
+            }
+            md.push('\n');
+        }
+        if let Some(s) = &self.sweep {
+            md.push_str(&format!(
+                "\n## Return conditioning\n\n{} (`{}`, step {}) on the fresh starts, {} episodes \
+                 per target.\n\n| target | return | success | mean return |\n|---|---:|---|---:|\n",
+                s.method,
+                s.run,
+                s.step,
+                e.sweep.as_ref().map_or(0, |s| s.episodes)
+            ));
+            for r in &s.rows {
+                md.push_str(&format!(
+                    "| {} | {} | {} | {:.1} |\n",
+                    r.target,
+                    r.target_rtg.map(|t| format!("{t:.0}")).unwrap_or_default(),
+                    r.success.text(),
+                    r.mean_return
+                ));
+            }
+            md.push_str("\n![return sweep](sweep.png)\n");
+        }
+        md
+    }
+
+    /// `results.md`, `results.json`, `curves.png`, `final.png` and `sweep.png` into `dir`.
+    pub fn write(&self, plan: &Plan, dir: &Path, command: &str) -> Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let json = serde_json::to_string_pretty(self)?;
+        dtpipe_core::write_atomic(&dir.join("results.json"), json.as_bytes())?;
+        dtpipe_core::write_atomic(
+            &dir.join("results.md"),
+            self.markdown(plan, command).as_bytes(),
+        )?;
+        crate::plot::curves(self, &dir.join("curves.png"))?;
+        crate::plot::finals(self, &dir.join("final.png"))?;
+        if let (Some(settings), Some(s)) = (plan.sweep_settings(), &self.sweep) {
+            let run = plan.runs.iter().find(|r| r.name == s.run).expect("planned");
+            let figure = plan
+                .report_path(run, s.step, &settings)
+                .with_extension("png");
+            if figure.exists() {
+                std::fs::copy(&figure, dir.join("sweep.png"))
+                    .with_context(|| format!("cannot copy {}", figure.display()))?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A method's curve successes at `step`, pooled over its seeds.
+pub fn pooled_at(m: &MethodResult, step: u64) -> (usize, usize) {
+    m.seeds
+        .iter()
+        .filter_map(|s| s.curve.iter().find(|p| p.step == step))
+        .fold((0, 0), |(k, n), p| {
+            (k + p.success.successes, n + p.success.episodes)
+        })
+}
+
+/// Training samples per second measured by finished runs of the same preset and K.
+fn measured_rate(plan: &Plan, run: &RunPlan) -> Result<Option<f64>> {
+    let same = |r: &RunPlan| {
+        r.flags.get("preset") == run.flags.get("preset")
+            && crate::plan::context_of(&r.flags).ok() == crate::plan::context_of(&run.flags).ok()
+    };
+    let mut rates = Vec::new();
+    for r in plan.runs.iter().filter(|r| same(r)) {
+        for row in read_metrics(&r.dir)? {
+            rates.push(row.samples_per_s);
+        }
+    }
+    if rates.is_empty() {
+        return Ok(None);
+    }
+    rates.sort_by(f64::total_cmp);
+    Ok(Some(rates[rates.len() / 2]))
+}
+
+/// The dry run: every stage, whether it is done, and the CPU time of what is left, from rates
+/// measured by this experiment's finished stages where there are any.
+pub fn estimate(plan: &Plan, _timings: &Timings) -> Result<Vec<String>> {
+    let e = &plan.experiment;
+    let mut lines = Vec::new();
+    let mut total = 0.0;
+    // env steps/s: the mean over the reports already written, else a 2-worker guess.
+    let mut env_rates = Vec::new();
+    for run in &plan.runs {
+        for step in plan.curve_steps(run) {
+            if let Some(r) = read_report(&plan.report_path(run, step, &plan.curve_settings()))? {
+                env_rates.push(r.throughput.env_steps_per_s);
+            }
+        }
+    }
+    let (env_rate, env_note) = if env_rates.is_empty() {
+        (100.0, "guessed: 100 env steps/s")
+    } else {
+        (
+            env_rates.iter().sum::<f64>() / env_rates.len() as f64,
+            "measured here",
+        )
+    };
+    for s in &plan.sources {
+        match &s.collect {
+            Some(inv) if !s.file.exists() => {
+                let c = e
+                    .data
+                    .iter()
+                    .find(|d| d.tag == s.tag)
+                    .and_then(|d| d.collect.as_ref());
+                let n = c.and_then(|c| c.episodes).unwrap_or(300) as f64;
+                let per = match c.map(|c| c.tier.as_str()) {
+                    Some("mg") => c.and_then(|c| c.horizon).unwrap_or(150) as f64,
+                    Some("ph") => 40.0,
+                    _ => 120.0,
+                };
+                let secs = n * per / 90.0;
+                total += secs;
+                lines.push(format!("todo  {:>6}  {}", minutes(secs), inv.display()));
+            }
+            Some(inv) => lines.push(format!("done  {:>6}  {}", "", inv.display())),
+            None => lines.push(format!("given         {}", s.file.display())),
+        }
+    }
+    for d in &plan.datasets {
+        let state = if d.dir.exists() { "done" } else { "todo" };
+        lines.push(format!("{state}  {:>6}  {}", "", d.invocation.display()));
+    }
+    let eval_secs = |episodes: usize| episodes as f64 * e.eval.horizon as f64 * 0.7 / env_rate;
+    for run in &plan.runs {
+        let batch = run
+            .flags
+            .get("batch")
+            .and_then(|v| v.as_integer())
+            .unwrap_or(256) as f64;
+        let (rate, note) = match measured_rate(plan, run)? {
+            Some(r) => (r, "measured here"),
+            None => {
+                let k = crate::plan::context_of(&run.flags)?.1 as f64;
+                let preset = run
+                    .flags
+                    .get("preset")
+                    .and_then(|v| v.as_str())
+                    .unwrap_or("small");
+                let base = match preset {
+                    "tiny" => 40_000.0,
+                    "large" => 400.0,
+                    _ => 2_100.0,
+                };
+                (base * (3.0 / k.max(3.0)), "guessed")
+            }
+        };
+        let (state, left) = match train_state(run)? {
+            TrainState::Done => ("done".to_string(), 0),
+            TrainState::Fresh { .. } => ("todo".to_string(), run.steps),
+            TrainState::Resume { from } => (format!("at {from}"), run.steps - from),
+        };
+        let secs = left as f64 * batch / rate;
+        total += secs;
+        lines.push(format!(
+            "{state:<5} {:>6}  {}  ({:.0} samples/s {note})",
+            minutes(secs),
+            run.invocation.display(),
+            rate
+        ));
+        let points = curve_points(plan, run)?;
+        let left_points = points.iter().filter(|(_, r)| r.is_none()).count();
+        let finals: usize = if e.eval.all_checkpoints { 3 } else { 1 };
+        let done_finals = if train_state(run)? == TrainState::Done {
+            let settings = plan.final_settings();
+            final_checkpoints(plan, run)?
+                .iter()
+                .filter(|(step, _, _)| plan.report_path(run, *step, &settings).exists())
+                .count()
+        } else {
+            0
+        };
+        let secs = eval_secs(left_points * e.curve.episodes)
+            + eval_secs(finals.saturating_sub(done_finals) * e.eval.episodes);
+        total += secs;
+        lines.push(format!(
+            "      {:>6}  eval {}: {} of {} curve points and {} final evaluations left ({env_note})",
+            minutes(secs),
+            run.name,
+            left_points,
+            points.len(),
+            finals.saturating_sub(done_finals)
+        ));
+    }
+    if let Some(sweep) = &e.sweep {
+        let n = sweep
+            .targets
+            .rsplit(':')
+            .next()
+            .and_then(|n| n.parse().ok())
+            .unwrap_or(1);
+        let secs = eval_secs(n * sweep.episodes);
+        total += secs;
+        lines.push(format!(
+            "      {:>6}  sweep {} targets × {} episodes",
+            minutes(secs),
+            n,
+            sweep.episodes
+        ));
+    }
+    lines.push(format!(
+        "left: about {:.1} CPU hours on this machine (estimates from the rates named on each line)",
+        total / 3600.0
+    ));
+    Ok(lines)
+}

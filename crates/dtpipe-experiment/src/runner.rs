@@ -1,0 +1,424 @@
+//! Runs a [`Plan`]: each stage whose output is missing, in order (collect, preprocess, then run
+//! by run: train, the curve's rollouts, the final evaluation), skipping what is done and
+//! resuming a training that was interrupted. A stage's output appears only once complete (every
+//! stage writes under a temporary name), so "its output exists" is "it is done".
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use dtpipe_core::{RunConfig, checkpoint_path, kept_checkpoint};
+use dtpipe_eval::report::Report;
+
+use crate::plan::{EvalSettings, Invocation, Plan, RunPlan};
+use crate::results::{self, ExperimentResults};
+
+/// Runs one stage's `dtpipe` command line.
+pub trait Executor {
+    /// `Ok(true)`: the stage finished; `Ok(false)`: it was interrupted (the experiment stops,
+    /// and the next invocation continues from there); `Err`: it failed.
+    fn run(&mut self, what: &str, invocation: &Invocation) -> Result<bool>;
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Print the plan and the estimated CPU time of what is left; run nothing.
+    pub dry_run: bool,
+    /// The command line that runs the experiment, for the results' header.
+    pub command: String,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    Complete,
+    Interrupted,
+    Planned,
+}
+
+/// Seconds each executed stage took, by its output path (`<work>/timings.json`), so that a
+/// table written in a later sitting still knows what earlier ones cost.
+#[derive(Debug, Default, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Timings(pub BTreeMap<String, f64>);
+
+impl Timings {
+    fn path(work: &Path) -> PathBuf {
+        work.join("timings.json")
+    }
+
+    pub fn load(work: &Path) -> Result<Self> {
+        let path = Self::path(work);
+        if !path.exists() {
+            return Ok(Self::default());
+        }
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("{} is not valid", path.display()))
+    }
+
+    fn save(&self, work: &Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self)?;
+        dtpipe_core::write_atomic(&Self::path(work), text.as_bytes())
+            .with_context(|| format!("cannot write {}", Self::path(work).display()))
+    }
+
+    pub fn get(&self, output: &Path) -> Option<f64> {
+        self.0.get(&output.display().to_string()).copied()
+    }
+
+    /// Adds to what the output already cost (a training resumed in three sittings is the sum).
+    fn add(&mut self, output: &Path, seconds: f64) {
+        *self.0.entry(output.display().to_string()).or_default() += seconds;
+    }
+}
+
+/// Where a run's training stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TrainState {
+    /// Nothing to keep (`overwrite`: a directory without a checkpoint is there).
+    Fresh {
+        overwrite: bool,
+    },
+    Resume {
+        from: u64,
+    },
+    Done,
+}
+
+/// The step of a run's checkpoint (`last`, `best`, `step-N`), read without libtorch.
+pub fn checkpoint_step(run: &Path, name: &str) -> Result<Option<u64>> {
+    let path = checkpoint_path(run, name);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let checkpoint = dtpipe_export::Checkpoint::load(&path)?;
+    checkpoint
+        .step
+        .map(Some)
+        .with_context(|| format!("{}: no trainer step recorded", path.display()))
+}
+
+pub fn train_state(run: &RunPlan) -> Result<TrainState> {
+    if !run.dir.join(dtpipe_core::run::CONFIG_FILE).exists() {
+        return Ok(TrainState::Fresh {
+            overwrite: run.dir.exists(),
+        });
+    }
+    let Some(step) = checkpoint_step(&run.dir, "last")? else {
+        return Ok(TrainState::Fresh { overwrite: true });
+    };
+    // The config must load (an older run format is refused with what to do).
+    RunConfig::load(&run.dir).with_context(|| format!("run `{}`", run.name))?;
+    if step > run.steps {
+        bail!(
+            "{}: trained to step {step}, beyond the {} the experiment now asks for; a run \
+             cannot be shortened (its kept checkpoints up to {} are still evaluated if `steps` \
+             goes back to {step}, or give the method other flags for a new run)",
+            run.dir.display(),
+            run.steps,
+            run.steps
+        );
+    }
+    Ok(if step == run.steps {
+        TrainState::Done
+    } else {
+        TrainState::Resume { from: step }
+    })
+}
+
+/// A complete evaluation report, if `path` holds one.
+pub fn read_report(path: &Path) -> Result<Option<Report>> {
+    if !path.exists() {
+        return Ok(None);
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let report: Report = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not an eval report", path.display()))?;
+    Ok(report.complete.then_some(report))
+}
+
+/// The curve's step with the most successes (the later on a tie: more training for the same
+/// evidence), once every curve point is evaluated.
+pub fn best_rollout_step(points: &[(u64, Option<(usize, usize)>)]) -> Option<u64> {
+    if points.is_empty() || points.iter().any(|(_, r)| r.is_none()) {
+        return None;
+    }
+    points
+        .iter()
+        .map(|(step, r)| (r.expect("checked").0, *step))
+        .max()
+        .map(|(_, step)| step)
+}
+
+/// The checkpoints the final evaluation covers: the one the curve chose, and (with
+/// `all_checkpoints`) the last and the best-validation one; `(step, export-onnx name)`.
+pub fn final_checkpoints(plan: &Plan, run: &RunPlan) -> Result<Vec<(u64, String, &'static str)>> {
+    let points = curve_points(plan, run)?;
+    let Some(chosen) = best_rollout_step(&points) else {
+        return Ok(Vec::new());
+    };
+    let mut out = vec![(chosen, name_of(plan, run, chosen, None), "best rollout")];
+    if plan.experiment.eval.all_checkpoints {
+        out.push((run.steps, name_of(plan, run, run.steps, None), "last"));
+        if let Some(best) = checkpoint_step(&run.dir, "best")? {
+            out.push((
+                best,
+                name_of(plan, run, best, Some("best")),
+                "best validation",
+            ));
+        }
+    }
+    Ok(out)
+}
+
+/// How export-onnx names the checkpoint at `step`: a kept one if there is one.
+fn name_of(plan: &Plan, run: &RunPlan, step: u64, fallback: Option<&str>) -> String {
+    if step.is_multiple_of(plan.experiment.curve.every) {
+        kept_checkpoint(step)
+    } else if step == run.steps {
+        "last".into()
+    } else {
+        fallback.unwrap_or("last").into()
+    }
+}
+
+/// A learning curve: each kept step, with (successes, finished episodes) once evaluated.
+pub type CurvePoints = Vec<(u64, Option<(usize, usize)>)>;
+
+/// The curve's points, from the reports written so far.
+pub fn curve_points(plan: &Plan, run: &RunPlan) -> Result<CurvePoints> {
+    let settings = plan.curve_settings();
+    plan.curve_steps(run)
+        .into_iter()
+        .map(|step| {
+            let report = read_report(&plan.report_path(run, step, &settings))?;
+            Ok((
+                step,
+                report.map(|r| (r.results[0].successes, r.results[0].finished)),
+            ))
+        })
+        .collect()
+}
+
+struct Runner<'a> {
+    plan: &'a Plan,
+    exec: &'a mut dyn Executor,
+    timings: Timings,
+    log: &'a mut dyn FnMut(&str),
+}
+
+impl Runner<'_> {
+    /// Runs `invocation` unless `output` exists; `Ok(false)` when interrupted.
+    fn stage(&mut self, what: &str, output: &Path, invocation: &Invocation) -> Result<bool> {
+        if output.exists() {
+            (self.log)(&format!("done     {what}"));
+            return Ok(true);
+        }
+        self.execute(what, output, invocation)
+    }
+
+    fn execute(&mut self, what: &str, output: &Path, invocation: &Invocation) -> Result<bool> {
+        (self.log)(&format!(
+            "run      {what}\n         {}",
+            invocation.display()
+        ));
+        if let Some(parent) = output.parent() {
+            std::fs::create_dir_all(parent)
+                .with_context(|| format!("cannot create {}", parent.display()))?;
+        }
+        let started = Instant::now();
+        let finished = self
+            .exec
+            .run(what, invocation)
+            .with_context(|| format!("{what}: `{}` failed", invocation.display()))?;
+        self.timings.add(output, started.elapsed().as_secs_f64());
+        self.timings.save(&self.plan.work)?;
+        Ok(finished)
+    }
+
+    fn evaluate(
+        &mut self,
+        run: &RunPlan,
+        step: u64,
+        checkpoint: &str,
+        settings: &EvalSettings,
+        what: &str,
+    ) -> Result<bool> {
+        let policy = self.plan.policy_path(run, step);
+        let export = self.plan.export(run, step, checkpoint);
+        if !self.stage(
+            &format!("export   {} step {step}", run.name),
+            &policy,
+            &export,
+        )? {
+            return Ok(false);
+        }
+        let report = self.plan.report_path(run, step, settings);
+        let what = format!("{what} {} step {step}", run.name);
+        if read_report(&report)?.is_some() {
+            (self.log)(&format!("done     {what}"));
+            return Ok(true);
+        }
+        let mut eval = self.plan.eval(run, step, settings);
+        if report.exists() {
+            // An interrupted evaluation wrote a partial report ("complete": false).
+            eval.args.push("--overwrite".into());
+        }
+        self.execute(&what, &report, &eval)
+    }
+
+    fn train(&mut self, run: &RunPlan) -> Result<bool> {
+        let what = format!("train    {} ({} steps)", run.name, run.steps);
+        let out = run.dir.join(dtpipe_core::run::CONFIG_FILE);
+        match train_state(run)? {
+            TrainState::Done => {
+                (self.log)(&format!("done     {what}"));
+                Ok(true)
+            }
+            TrainState::Fresh { overwrite } => {
+                let mut inv = run.invocation.clone();
+                if overwrite {
+                    inv.args.push("--overwrite".into());
+                }
+                self.execute(&what, &out, &inv)
+            }
+            TrainState::Resume { from } => {
+                let inv = Invocation {
+                    args: vec![
+                        "train".into(),
+                        "--out".into(),
+                        run.dir.display().to_string(),
+                        "--resume".into(),
+                        "--steps".into(),
+                        run.steps.to_string(),
+                    ],
+                };
+                self.execute(&format!("{what}, resumed at step {from}"), &out, &inv)
+            }
+        }
+    }
+
+    fn all(&mut self) -> Result<bool> {
+        let plan = self.plan;
+        for s in &plan.sources {
+            if let Some(inv) = &s.collect {
+                if !self.stage(&format!("collect  {}", s.tag), &s.file, inv)? {
+                    return Ok(false);
+                }
+            } else if !s.file.exists() {
+                bail!("data `{}`: {} does not exist", s.tag, s.file.display());
+            }
+        }
+        for d in &plan.datasets {
+            let manifest = d.dir.join(dtpipe_dataset::MANIFEST_FILE);
+            if d.dir.exists() && !manifest.exists() {
+                bail!(
+                    "{} exists but holds no manifest: not a dataset this experiment wrote; \
+                     move it away",
+                    d.dir.display()
+                );
+            }
+            let what = format!("preprocess {}", d.tags.join("+"));
+            if !self.stage(&what, &d.dir, &d.invocation)? {
+                return Ok(false);
+            }
+        }
+        let curve = plan.curve_settings();
+        let fin = plan.final_settings();
+        for (i, run) in plan.runs.iter().enumerate() {
+            (self.log)(&format!(
+                "── run {}/{}: {} seed {}",
+                i + 1,
+                plan.runs.len(),
+                run.method,
+                run.seed
+            ));
+            if !self.train(run)? {
+                return Ok(false);
+            }
+            for step in plan.curve_steps(run) {
+                if !self.evaluate(run, step, &kept_checkpoint(step), &curve, "curve   ")? {
+                    return Ok(false);
+                }
+            }
+            let mut seen = Vec::new();
+            for (step, checkpoint, _) in final_checkpoints(plan, run)? {
+                if !seen.contains(&step) {
+                    seen.push(step);
+                    if !self.evaluate(run, step, &checkpoint, &fin, "final   ")? {
+                        return Ok(false);
+                    }
+                }
+            }
+        }
+        if let Some(sweep) = plan.sweep_settings() {
+            let partial = results::gather(plan, &self.timings)?;
+            if let Some((run, step)) = results::sweep_choice(plan, &partial) {
+                let checkpoint = name_of(plan, run, step, Some("best"));
+                if !self.evaluate(run, step, &checkpoint, &sweep, "sweep   ")? {
+                    return Ok(false);
+                }
+            }
+        }
+        Ok(true)
+    }
+}
+
+/// Runs what is left of `plan` (or, with `dry_run`, prints it), then writes the results
+/// directory with everything finished so far.
+pub fn run(
+    plan: &Plan,
+    exec: &mut dyn Executor,
+    opts: &RunOptions,
+    log: &mut dyn FnMut(&str),
+) -> Result<(Outcome, Option<ExperimentResults>)> {
+    std::fs::create_dir_all(&plan.work)
+        .with_context(|| format!("cannot create {}", plan.work.display()))?;
+    let timings = Timings::load(&plan.work)?;
+    if opts.dry_run {
+        for line in crate::results::estimate(plan, &timings)? {
+            log(&line);
+        }
+        return Ok((Outcome::Planned, None));
+    }
+    let mut runner = Runner {
+        plan,
+        exec,
+        timings,
+        log,
+    };
+    let finished = runner.all()?;
+    let results = results::gather(plan, &runner.timings)?;
+    results.write(plan, &plan.experiment.results_dir(), &opts.command)?;
+    Ok((
+        if finished {
+            Outcome::Complete
+        } else {
+            Outcome::Interrupted
+        },
+        Some(results),
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_curve_chooses_the_most_successes_and_the_later_step_on_a_tie() {
+        let p = |v: &[(u64, usize)]| -> Vec<(u64, Option<(usize, usize)>)> {
+            v.iter().map(|&(s, k)| (s, Some((k, 10)))).collect()
+        };
+        assert_eq!(
+            best_rollout_step(&p(&[(10, 3), (20, 7), (30, 5)])),
+            Some(20)
+        );
+        assert_eq!(
+            best_rollout_step(&p(&[(10, 7), (20, 7), (30, 5)])),
+            Some(20)
+        );
+        assert_eq!(best_rollout_step(&[(10, Some((1, 2))), (20, None)]), None);
+        assert_eq!(best_rollout_step(&[]), None);
+    }
+}

@@ -1,0 +1,309 @@
+//! The experiment file (`pipelines/*.toml`), as written by a user. Stage options are kept as
+//! the stage's own flag names (`warmup-steps = 2000` is `dtpipe train --warmup-steps 2000`), so
+//! the file says exactly what each stage is told; the CLI checks them against the stages' flags.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail, ensure};
+use serde::Deserialize;
+
+/// A stage's options: flag name (without `--`) → value. Sorted, so a key hashes the same
+/// whatever order the file lists them in.
+pub type Flags = BTreeMap<String, toml::Value>;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct Experiment {
+    /// Names `results/<name>/` and the default work directory.
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    /// Where stage outputs go (not committed) [default: out/experiments/<name>].
+    pub work: Option<PathBuf>,
+    /// Where the table and figures go (committed) [default: results/<name>].
+    pub results: Option<PathBuf>,
+    /// Env workers for collection and evaluation.
+    #[serde(default = "default_workers")]
+    pub workers: usize,
+    /// The data sources, each a tag (`ph`, `mh`, `mg`) and either a collection or a file.
+    pub data: Vec<DataSource>,
+    /// `dtpipe preprocess` flags shared by every dataset (not `input`, `output`, `context`).
+    #[serde(default)]
+    pub preprocess: Flags,
+    /// `dtpipe train` flags every method starts from (a method's own keys win).
+    #[serde(default)]
+    pub train: Flags,
+    /// Training seeds of a method that names none.
+    #[serde(default = "default_seeds")]
+    pub seeds: Vec<u64>,
+    pub method: Vec<MethodSpec>,
+    /// Rollouts during training: every `every` steps, `episodes` episodes on fixed starts.
+    pub curve: CurveSpec,
+    /// The final evaluation: fresh starts on the checkpoints the curve chose.
+    pub eval: EvalSpec,
+    /// A target-return sweep of the best DT's chosen checkpoint.
+    pub sweep: Option<SweepSpec>,
+}
+
+fn default_workers() -> usize {
+    2
+}
+
+fn default_seeds() -> Vec<u64> {
+    vec![0]
+}
+
+/// One data source: `collect = { … }` (made here) or `path = "…"` (a robomimic file).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct DataSource {
+    pub tag: String,
+    pub collect: Option<CollectSpec>,
+    pub path: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct CollectSpec {
+    pub task: String,
+    pub tier: String,
+    /// [default: robomimic's size for the tier]
+    pub episodes: Option<usize>,
+    #[serde(default)]
+    pub seed: u64,
+    pub horizon: Option<usize>,
+}
+
+/// A named row of the table: a method's training flags, the data tags it trains on, its seeds.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub struct MethodSpec {
+    /// The row's name (`DT-20`, `BC (PH only)`).
+    pub name: String,
+    /// Tags of the sources it trains on [default: all].
+    pub data: Option<Vec<String>>,
+    /// [default: the experiment's `seeds`]
+    pub seeds: Option<Vec<u64>>,
+    /// The seed paper's success rate for this row, in percent, shown beside ours.
+    pub paper: Option<f64>,
+    /// Every other key is a `dtpipe train` flag.
+    #[serde(flatten)]
+    pub train: Flags,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct CurveSpec {
+    /// Steps between kept checkpoints (`dtpipe train --keep-every`).
+    pub every: u64,
+    pub episodes: usize,
+    /// Eval seed of the curve's starts; the final evaluation must use another.
+    pub seed: u64,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct EvalSpec {
+    pub episodes: usize,
+    pub seed: u64,
+    #[serde(default = "default_horizon")]
+    pub horizon: usize,
+    #[serde(default = "default_target")]
+    pub target_rtg: String,
+    /// Also evaluate the last and the best-validation checkpoints on the fresh starts.
+    #[serde(default = "yes")]
+    pub all_checkpoints: bool,
+}
+
+fn default_horizon() -> usize {
+    200
+}
+
+fn default_target() -> String {
+    "p95".into()
+}
+
+fn yes() -> bool {
+    true
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct SweepSpec {
+    /// `dtpipe eval --sweep-rtg` (e.g. `0:500:6`).
+    pub targets: String,
+    pub episodes: usize,
+    /// The method to sweep [default: the DT row with the best final success].
+    pub method: Option<String>,
+}
+
+impl Experiment {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let spec: Self = toml::from_str(&text)
+            .with_context(|| format!("{}: not a valid experiment file", path.display()))?;
+        spec.validate()
+            .with_context(|| format!("{}: not a valid experiment", path.display()))?;
+        Ok(spec)
+    }
+
+    pub fn work_dir(&self) -> PathBuf {
+        self.work
+            .clone()
+            .unwrap_or_else(|| Path::new("out/experiments").join(&self.name))
+    }
+
+    pub fn results_dir(&self) -> PathBuf {
+        self.results
+            .clone()
+            .unwrap_or_else(|| Path::new("results").join(&self.name))
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        ensure!(
+            !self.name.is_empty()
+                && self
+                    .name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_'),
+            "name `{}`: use letters, digits, - and _ (it names directories)",
+            self.name
+        );
+        ensure!(self.workers >= 1, "workers must be at least 1");
+        ensure!(!self.data.is_empty(), "no [[data]] source");
+        let mut tags = Vec::new();
+        for d in &self.data {
+            ensure!(
+                !d.tag.is_empty() && d.tag.chars().all(|c| c.is_ascii_alphanumeric()),
+                "data tag `{}`: use letters and digits",
+                d.tag
+            );
+            ensure!(!tags.contains(&&d.tag), "data tag `{}` given twice", d.tag);
+            tags.push(&d.tag);
+            match (&d.collect, &d.path) {
+                (Some(_), None) | (None, Some(_)) => {}
+                _ => bail!(
+                    "data `{}`: give exactly one of `collect = {{ … }}` and `path = \"…\"`",
+                    d.tag
+                ),
+            }
+        }
+        for key in ["input", "output", "context", "overwrite"] {
+            ensure!(
+                !self.preprocess.contains_key(key),
+                "[preprocess] `{key}` is the experiment's to set"
+            );
+        }
+        ensure!(!self.method.is_empty(), "no [[method]]");
+        let mut names = Vec::new();
+        for m in &self.method {
+            ensure!(!names.contains(&&m.name), "method `{}` given twice", m.name);
+            names.push(&m.name);
+            for tag in m.data.iter().flatten() {
+                ensure!(
+                    tags.contains(&tag),
+                    "method `{}`: no data source tagged `{tag}`",
+                    m.name
+                );
+            }
+            ensure!(
+                m.seeds.as_ref().is_none_or(|s| !s.is_empty()),
+                "method `{}`: empty seeds",
+                m.name
+            );
+        }
+        for flags in std::iter::once(&self.train).chain(self.method.iter().map(|m| &m.train)) {
+            for key in [
+                "data",
+                "out",
+                "config",
+                "seed",
+                "keep-every",
+                "resume",
+                "overwrite",
+            ] {
+                ensure!(
+                    !flags.contains_key(key),
+                    "train `{key}` is the experiment's to set (seeds: `seeds = [...]`; \
+                     kept checkpoints: [curve] every)"
+                );
+            }
+        }
+        ensure!(!self.seeds.is_empty(), "empty seeds");
+        ensure!(self.curve.every >= 1, "[curve] every must be at least 1");
+        ensure!(
+            self.curve.episodes >= 1 && self.eval.episodes >= 1,
+            "episodes must be at least 1"
+        );
+        ensure!(
+            self.curve.seed != self.eval.seed,
+            "[eval] seed must differ from [curve] seed: the final number comes from fresh starts"
+        );
+        if let Some(sweep) = &self.sweep {
+            ensure!(sweep.episodes >= 1, "[sweep] episodes must be at least 1");
+            if let Some(m) = &sweep.method {
+                ensure!(
+                    names.contains(&m),
+                    "[sweep] method `{m}` is not a [[method]]"
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TINY: &str = r#"
+name = "tiny"
+[[data]]
+tag = "ph"
+collect = { task = "lift", tier = "ph", episodes = 2 }
+[train]
+preset = "tiny"
+steps = 20
+[[method]]
+name = "BC"
+method = "bc"
+[curve]
+every = 10
+episodes = 2
+seed = 1
+[eval]
+episodes = 2
+seed = 2
+"#;
+
+    fn parse(text: &str) -> Result<Experiment> {
+        let spec: Experiment = toml::from_str(text)?;
+        spec.validate()?;
+        Ok(spec)
+    }
+
+    #[test]
+    fn a_methods_other_keys_are_its_train_flags() {
+        let spec = parse(TINY).unwrap();
+        assert_eq!(spec.method[0].train["method"].as_str(), Some("bc"));
+        assert_eq!(spec.work_dir(), Path::new("out/experiments/tiny"));
+        assert_eq!(spec.eval.horizon, 200);
+    }
+
+    #[test]
+    fn mistakes_are_named() {
+        let same_seed = TINY.replace("seed = 2", "seed = 1");
+        let e = format!("{:#}", parse(&same_seed).unwrap_err());
+        assert!(e.contains("fresh starts"), "{e}");
+        let unknown_tag = TINY.replace("method = \"bc\"", "method = \"bc\"\ndata = [\"mg\"]");
+        let e = format!("{:#}", parse(&unknown_tag).unwrap_err());
+        assert!(e.contains("no data source tagged `mg`"), "{e}");
+        let own_seed = TINY.replace("steps = 20", "steps = 20\nseed = 3");
+        let e = format!("{:#}", parse(&own_seed).unwrap_err());
+        assert!(e.contains("`seed`"), "{e}");
+        let typo = TINY.replace("[curve]", "[curve]\nevery_n = 3");
+        assert!(parse(&typo).is_err());
+    }
+}

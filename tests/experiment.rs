@@ -1,0 +1,212 @@
+//! `dtpipe experiment` end to end against real robosuite (needs the set-up's venv): a tiny
+//! experiment (two collected Lift sources, BC and DT-3 on the `tiny` preset, a two-point
+//! learning curve, three final checkpoints, a two-target sweep) run once straight through, and
+//! once interrupted by Ctrl-C and run again: the rerun skips what was finished and the results
+//! equal the straight run's.
+
+mod common;
+
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+fn require_venv() {
+    let venv = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
+    assert!(
+        venv.is_file(),
+        "these tests need the simulator venv at {}: run `bash scripts/setup.sh` first",
+        venv.display()
+    );
+}
+
+fn write_experiment(dir: &Path) -> PathBuf {
+    let text = format!(
+        r#"
+name = "tiny"
+description = "A test."
+work = "{work}"
+results = "{results}"
+workers = 1
+[[data]]
+tag = "ph"
+collect = {{ task = "lift", tier = "ph", episodes = 3, seed = 11, horizon = 150 }}
+[[data]]
+tag = "mg"
+collect = {{ task = "lift", tier = "mg", episodes = 2, seed = 11, horizon = 30 }}
+[train]
+preset = "tiny"
+steps = 1200
+batch = 32
+warmup-steps = 20
+eval-every = 250
+checkpoint-every = 50
+log-every = 50
+threads = 1
+[[method]]
+name = "BC"
+method = "bc"
+paper = 35
+[[method]]
+name = "DT-3"
+context = 3
+paper = 92
+[curve]
+every = 600
+episodes = 2
+seed = 1
+[eval]
+episodes = 2
+seed = 2
+horizon = 30
+[sweep]
+targets = "0:500:2"
+episodes = 1
+"#,
+        work = dir.join("work").display(),
+        results = dir.join("results").display()
+    );
+    let path = dir.join("tiny.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn experiment(file: &Path) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_dtpipe"));
+    cmd.args(["experiment", file.to_str().unwrap()])
+        .env("DTPIPE_LOG", "warn");
+    cmd
+}
+
+fn ok(out: Output) -> String {
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "experiment failed:\n{stderr}");
+    stderr
+}
+
+fn results(dir: &Path) -> Value {
+    let text = std::fs::read_to_string(dir.join("results/results.json")).unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+fn mtime(path: &Path) -> std::time::SystemTime {
+    std::fs::metadata(path).unwrap().modified().unwrap()
+}
+
+#[test]
+fn an_interrupted_experiment_continues_to_the_same_results() {
+    require_venv();
+    let tmp = tempfile::tempdir().unwrap();
+    let straight = tmp.path().join("straight");
+    let broken = tmp.path().join("broken");
+    std::fs::create_dir_all(&straight).unwrap();
+    std::fs::create_dir_all(&broken).unwrap();
+
+    // The dry run lists every stage before anything exists.
+    let file = write_experiment(&straight);
+    let plan = ok(experiment(&file).arg("--dry-run").output().unwrap());
+    assert!(
+        plan.contains("todo")
+            && plan.contains("dtpipe collect --task lift --tier ph")
+            && plan.contains("--keep-every 600")
+            && plan.contains("CPU hours"),
+        "{plan}"
+    );
+
+    ok(experiment(&file).output().unwrap());
+    let a = results(&straight);
+    assert_eq!(a["complete"], true, "{a:#}");
+    let methods = a["methods"].as_array().unwrap();
+    assert_eq!(methods.len(), 2);
+    for m in methods {
+        let seed = &m["seeds"][0];
+        let steps: Vec<u64> = seed["curve"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p["step"].as_u64().unwrap())
+            .collect();
+        assert_eq!(steps, [600, 1200], "{m:#}");
+        let labels: Vec<&str> = seed["finals"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|f| f["checkpoint"].as_str().unwrap())
+            .collect();
+        assert_eq!(labels, ["best rollout", "last", "best validation"], "{m:#}");
+        assert_eq!(m["selected"]["episodes"], 2, "{m:#}");
+    }
+    assert_eq!(a["sweep"]["rows"].as_array().unwrap().len(), 2, "{a:#}");
+    let md = std::fs::read_to_string(straight.join("results/results.md")).unwrap();
+    assert!(
+        md.contains("| BC | 35% |") && md.contains("| DT-3 | 92% |"),
+        "{md}"
+    );
+    for png in ["curves.png", "final.png", "sweep.png"] {
+        assert!(straight.join("results").join(png).is_file(), "{png}");
+    }
+
+    // Again in another directory, stopped by Ctrl-C once the first training has logged.
+    let file = write_experiment(&broken);
+    let mut child = experiment(&file)
+        .stderr(std::process::Stdio::piped())
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    let runs = broken.join("work/runs");
+    loop {
+        let logged = std::fs::read_dir(&runs)
+            .is_ok_and(|mut d| d.any(|e| e.unwrap().path().join("metrics.jsonl").exists()));
+        if logged {
+            break;
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "finished before any training"
+        );
+        assert!(
+            started.elapsed() < Duration::from_secs(300),
+            "no training started"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // The whole group, as a terminal's Ctrl-C: the experiment and its running stage.
+    let status = Command::new("kill")
+        .args(["-INT", "--", &format!("-{}", child.id())])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{stderr}");
+    assert!(stderr.contains("rerun `dtpipe experiment"), "{stderr}");
+    let collected: Vec<PathBuf> = std::fs::read_dir(broken.join("work/collect"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(collected.len(), 2, "{collected:?}");
+    let before: Vec<_> = collected.iter().map(|p| mtime(p)).collect();
+
+    let rerun = ok(experiment(&file).output().unwrap());
+    assert!(
+        rerun.contains("done     collect  ph")
+            && rerun.contains("done     collect  mg")
+            && rerun.contains("done     preprocess ph+mg"),
+        "{rerun}"
+    );
+    assert!(!rerun.contains("run      collect"), "{rerun}");
+    let after: Vec<_> = collected.iter().map(|p| mtime(p)).collect();
+    assert_eq!(before, after, "collected files were rewritten");
+
+    let b = results(&broken);
+    assert_eq!(b["methods"], a["methods"]);
+    assert_eq!(b["sweep"], a["sweep"]);
+    assert_eq!(b["complete"], true);
+
+    // A third run finds everything done and changes nothing.
+    let third = ok(experiment(&file).output().unwrap());
+    assert!(!third.contains("run      "), "{third}");
+}
