@@ -88,7 +88,12 @@ fn ph_lift_collects_reads_preprocesses_and_replays() {
     ];
     let stdout = dtpipe_ok(&args);
     assert!(stdout.contains("3 lift ph demos, 3 successful"), "{stdout}");
-    assert!(!dir.path().join("lift_ph.hdf5.partial").exists());
+    let leftovers: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".partial"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
 
     let file = RobomimicFile::open(&out).unwrap();
     assert_eq!(file.demo_names(), ["demo_0", "demo_1", "demo_2"]);

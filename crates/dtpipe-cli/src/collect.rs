@@ -19,25 +19,27 @@ use ndarray::{Array1, Array2};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Task: lift (robosuite Lift) or can (PickPlaceCan).
+    /// Task: lift (robosuite Lift) or can (PickPlaceCan). Required unless --replay.
     #[arg(long, value_enum, required_unless_present = "replay")]
     task: Option<TaskArg>,
     /// Quality tier: ph (one proficient operator, all succeed), mh (six operators at three
     /// skill levels, with robomimic's operator masks), mg (150-step machine rollouts, mostly
-    /// failures).
+    /// failures). Required unless --preset or --replay.
     #[arg(long, value_enum, required_unless_present_any = ["replay", "preset"], conflicts_with = "preset")]
     tier: Option<TierArg>,
     /// Number of demos (default: robomimic's size for the tier: ph 200, mh 300, mg 1500 for
     /// lift / 3900 for can).
     #[arg(long, conflicts_with = "preset")]
     episodes: Option<usize>,
-    /// Output HDF5 file (written to `<output>.partial`, renamed when complete).
+    /// Output HDF5 file (written under a temporary name beside it, renamed when complete).
+    /// Required unless --preset or --replay.
     #[arg(long, required_unless_present_any = ["replay", "preset"], conflicts_with = "preset")]
     output: Option<PathBuf>,
-    /// `paper`: ph.hdf5, mh.hdf5 and mg.hdf5 at robomimic's sizes into --output-dir.
+    /// `paper`: ph.hdf5, mh.hdf5 and mg.hdf5 at robomimic's sizes into --output-dir
+    /// [default: none: the one --tier into --output].
     #[arg(long, value_enum, requires = "output_dir")]
     preset: Option<PresetArg>,
-    /// Directory for --preset's files.
+    /// Directory for --preset's files (required with it).
     #[arg(long, requires = "preset")]
     output_dir: Option<PathBuf>,
     /// Env worker processes run in parallel (each ~750 MB; more than the cores add nothing).
@@ -62,7 +64,7 @@ pub struct Args {
     timeout: f64,
     /// Instead of collecting: replay FILE one step at a time and check every step reproduces
     /// the recorded next state (max abs error ≤ 1e-3 on qpos and robot qvel, ≤ 1.0 on free
-    /// objects' velocities) and next obs (≤ 1e-2).
+    /// objects' velocities) and next obs (≤ 1e-2) [default: collect].
     #[arg(long, conflicts_with_all = ["task", "tier", "episodes", "output", "preset", "output_dir", "horizon", "overwrite"])]
     replay: Option<PathBuf>,
 }
@@ -167,6 +169,7 @@ fn collect_file(
 ) -> Result<()> {
     let specs = collect::plan(task, tier, n, args.horizon)?;
     let mut writer = RobomimicWriter::create(path, args.overwrite)?;
+    crate::report_stale(writer.stale_removed());
     let env_args = dtpipe_envs::robomimic_json(&pool.env().env_args);
     let retries_before = pool.stats().retries;
     let start = Instant::now();

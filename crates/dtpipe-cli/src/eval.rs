@@ -14,7 +14,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The ONNX policy from `dtpipe export-onnx`.
+    /// The ONNX policy from `dtpipe export-onnx`. Required unless --scripted.
     #[arg(long, required_unless_present = "scripted")]
     policy: Option<PathBuf>,
     /// Evaluate the scripted collection controllers instead of a policy: the env's reference
@@ -25,7 +25,8 @@ pub struct Args {
     #[arg(long, default_value = "ph", requires = "scripted")]
     skill: String,
     /// The task. With a policy, a check: the env is rebuilt from the policy's recorded
-    /// env_args, and a different task there is an error.
+    /// env_args, and a different task there is an error [default: the policy's]. Required with
+    /// --scripted.
     #[arg(long, value_enum)]
     task: Option<TaskArg>,
     /// Episodes (per target return).
@@ -42,7 +43,8 @@ pub struct Args {
     #[arg(long, default_value = "p95")]
     target_rtg: String,
     /// Evaluate a range of target returns instead, FROM:TO:N (e.g. p20:p100:9 or 0:500:6),
-    /// each on the same env seeds, and draw achieved return and success rate against target.
+    /// each on the same env seeds, and draw achieved return and success rate against target
+    /// [default: none: one target, --target-rtg].
     #[arg(long, conflicts_with = "target_rtg")]
     sweep_rtg: Option<String>,
     /// Sample actions from the policy's distribution (the default).

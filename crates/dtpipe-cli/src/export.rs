@@ -30,7 +30,7 @@ pub struct Args {
     #[arg(long)]
     no_verify: bool,
     /// Also write the check's inputs and both sets of outputs to this JSON file (for other
-    /// runtimes' parity tests).
+    /// runtimes' parity tests) [default: none].
     #[arg(long, conflicts_with = "no_verify")]
     check_file: Option<PathBuf>,
 }

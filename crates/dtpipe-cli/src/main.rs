@@ -108,3 +108,50 @@ fn main() -> ExitCode {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    /// Every flag of every subcommand has help text, and an optional flag that takes a value says
+    /// what applies without it: clap's `[default: …]`, or a default named in its text.
+    #[test]
+    fn every_flag_has_help_and_its_default() {
+        let mut missing = Vec::new();
+        let mut cli = Cli::command();
+        cli.build();
+        let mut valued = 0;
+        for sub in cli.get_subcommands() {
+            for arg in sub.get_arguments() {
+                let id = arg.get_id().as_str();
+                if id == "help" || id == "version" {
+                    continue;
+                }
+                let help = arg
+                    .get_long_help()
+                    .or(arg.get_help())
+                    .map(|h| h.to_string())
+                    .unwrap_or_default();
+                if help.trim().is_empty() {
+                    missing.push(format!("{} --{id}: no help", sub.get_name()));
+                    continue;
+                }
+                let takes_value = arg.get_num_args().is_some_and(|n| n.takes_values())
+                    && !matches!(arg.get_action(), clap::ArgAction::SetTrue);
+                let says_default = !arg.get_default_values().is_empty()
+                    || help.contains("default")
+                    || help.contains("Required")
+                    || help.contains("required with")
+                    || arg.is_required_set()
+                    || arg.is_positional();
+                valued += usize::from(takes_value);
+                if takes_value && !says_default {
+                    missing.push(format!("{} --{id}: no default stated", sub.get_name()));
+                }
+            }
+        }
+        assert!(valued > 50, "only {valued} flags with values found");
+        assert!(missing.is_empty(), "{}", missing.join("\n"));
+    }
+}

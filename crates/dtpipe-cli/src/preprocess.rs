@@ -27,7 +27,8 @@ pub struct Args {
     /// Observation keys to concatenate, in order (each `obs/<key>` in the files).
     #[arg(long, value_delimiter = ',', default_value = DEFAULT_OBS_KEYS)]
     obs_keys: Vec<String>,
-    /// Use only the demos of this robomimic filter key (`mask/<KEY>`) in every input.
+    /// Use only the demos of this robomimic filter key (`mask/<KEY>`) in every input
+    /// [default: every demo].
     #[arg(long, value_name = "KEY")]
     filter_key: Option<String>,
     /// Reward: semi-sparse (bonus max(H - s, 0) at the first success step s), sparse (1 at the

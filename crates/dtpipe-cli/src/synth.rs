@@ -13,7 +13,7 @@ pub struct Args {
     /// Number of demos to write.
     #[arg(long, default_value_t = 20)]
     demos: usize,
-    /// Output HDF5 file (written to `<output>.partial`, renamed when complete).
+    /// Output HDF5 file (written under a temporary name beside it, renamed when complete).
     #[arg(long)]
     output: PathBuf,
     /// Random seed; the same seed gives the same file contents.

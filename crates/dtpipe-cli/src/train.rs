@@ -15,13 +15,16 @@ use tch::Device;
 /// applies when neither gives it) is in its help text, from `TrainConfig::default()`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// A dataset directory written by `dtpipe preprocess`.
+    /// A dataset directory written by `dtpipe preprocess`. Required (or `data` in --config),
+    /// except with --resume [default there: the run's own].
     #[arg(long)]
     data: Option<PathBuf>,
-    /// The run directory to create (or continue, with --resume).
+    /// The run directory to create (or continue, with --resume). Required (or `out` in
+    /// --config).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// A TOML file with any of these options (flags given here win), e.g. pipelines/*.toml.
+    /// A TOML file with any of these options (flags given here win), e.g. pipelines/*.toml
+    /// [default: none].
     #[arg(long)]
     config: Option<PathBuf>,
     /// dt, or a baseline: bc (K=1, no RTG, no previous action), bc-action, filtered-bc, rcbc
@@ -52,7 +55,7 @@ pub struct Args {
     /// Optimizer steps [default: 10000].
     #[arg(long, conflicts_with = "epochs")]
     steps: Option<u64>,
-    /// Passes over the training windows, instead of --steps.
+    /// Passes over the training windows, instead of --steps [default: none: --steps].
     #[arg(long)]
     epochs: Option<f64>,
     /// Windows per optimizer step [default: 256].
@@ -106,7 +109,8 @@ pub struct Args {
     /// --steps, which may extend it.
     #[arg(long)]
     resume: bool,
-    /// Replace an existing run directory in --out.
+    /// Replace an existing run directory in --out: the old run is set aside until the new one
+    /// finishes (or is stopped with a checkpoint), and put back if it fails.
     #[arg(long)]
     overwrite: bool,
     /// Skip checking the dataset's shards against the manifest's sha256 before the first step.

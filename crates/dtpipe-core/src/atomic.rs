@@ -79,6 +79,88 @@ pub fn remove_stale_partials(path: &Path) -> Vec<PathBuf> {
     removed
 }
 
+/// `dir`'s set-aside name while a replacement is made: `out` → `.out.replaced-<pid>`.
+fn set_aside_path(dir: &Path, pid: u32) -> PathBuf {
+    let name = dir.file_name().unwrap_or_default().to_string_lossy();
+    dir.with_file_name(format!(".{name}.replaced-{pid}"))
+}
+
+/// A directory moved aside while its replacement is built at its path, so that the old one is
+/// gone only once the new one is complete ([`SetAside::commit`]) and comes back if building
+/// fails ([`SetAside::restore`]) or the process dies ([`restore_stale_set_asides`]).
+#[derive(Debug)]
+pub struct SetAside {
+    original: PathBuf,
+    aside: PathBuf,
+}
+
+impl SetAside {
+    /// Renames `dir` to `.<name>.replaced-<pid>` beside it, leaving its path free.
+    pub fn new(dir: &Path) -> io::Result<Self> {
+        let aside = set_aside_path(dir, std::process::id());
+        std::fs::rename(dir, &aside).map_err(|e| with_path(e, "set aside", dir))?;
+        Ok(Self {
+            original: dir.to_path_buf(),
+            aside,
+        })
+    }
+
+    /// The replacement is complete: the old directory is deleted.
+    pub fn commit(self) -> io::Result<()> {
+        std::fs::remove_dir_all(&self.aside).map_err(|e| with_path(e, "remove", &self.aside))
+    }
+
+    /// The replacement failed: whatever was built at the path is deleted and the old directory
+    /// put back.
+    pub fn restore(self) -> io::Result<()> {
+        put_back(&self.original, &self.aside)
+    }
+}
+
+fn put_back(original: &Path, aside: &Path) -> io::Result<()> {
+    if original.exists() {
+        std::fs::remove_dir_all(original).map_err(|e| with_path(e, "remove", original))?;
+    }
+    std::fs::rename(aside, original).map_err(|e| with_path(e, "restore", original))
+}
+
+/// Puts back what processes no longer running had set aside for `dir` and never replaced (their
+/// unfinished replacement at `dir` is deleted); returns the restored paths' set-aside names.
+pub fn restore_stale_set_asides(dir: &Path) -> Vec<PathBuf> {
+    let parent = match dir.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let name = dir.file_name().unwrap_or_default().to_string_lossy();
+    let prefix = format!(".{name}.replaced-");
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return Vec::new();
+    };
+    let mut restored = Vec::new();
+    for entry in entries.flatten() {
+        let file = entry.file_name().to_string_lossy().into_owned();
+        let Some(pid) = file
+            .strip_prefix(&prefix)
+            .and_then(|p| p.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if pid == std::process::id() || is_running(pid) {
+            continue;
+        }
+        // One set-aside per dead process; if several died, the first restored wins and the
+        // others are what it replaced.
+        if restored.is_empty() {
+            if put_back(dir, &entry.path()).is_ok() {
+                restored.push(entry.path());
+            }
+        } else if std::fs::remove_dir_all(entry.path()).is_ok() {
+            restored.push(entry.path());
+        }
+    }
+    restored
+}
+
 fn with_path(e: io::Error, what: &str, path: &Path) -> io::Error {
     io::Error::new(e.kind(), format!("cannot {what} {}: {e}", path.display()))
 }
@@ -167,5 +249,37 @@ mod tests {
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
         write_atomic(&path, b"new").unwrap();
         assert_eq!(std::fs::read(&path).unwrap(), b"new");
+    }
+
+    #[test]
+    fn a_set_aside_directory_comes_back_unless_its_replacement_completes() {
+        let tmp = tempfile::tempdir().unwrap();
+        let run = tmp.path().join("run");
+        std::fs::create_dir(&run).unwrap();
+        std::fs::write(run.join("old"), b"old").unwrap();
+        // Failed: the new one is deleted, the old one back.
+        let aside = SetAside::new(&run).unwrap();
+        assert!(!run.exists());
+        std::fs::create_dir(&run).unwrap();
+        std::fs::write(run.join("new"), b"new").unwrap();
+        aside.restore().unwrap();
+        assert!(run.join("old").exists() && !run.join("new").exists());
+        // Completed: the old one is gone.
+        let aside = SetAside::new(&run).unwrap();
+        std::fs::create_dir(&run).unwrap();
+        std::fs::write(run.join("new"), b"new").unwrap();
+        aside.commit().unwrap();
+        assert!(run.join("new").exists() && !run.join("old").exists());
+        assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 1);
+        // A dead process's set-aside is put back over its unfinished replacement; a live
+        // one's is left alone.
+        let dead = tmp.path().join(".run.replaced-4194305");
+        std::fs::create_dir(&dead).unwrap();
+        std::fs::write(dead.join("old"), b"old").unwrap();
+        let live = set_aside_path(&run, std::process::id());
+        std::fs::create_dir(&live).unwrap();
+        assert_eq!(restore_stale_set_asides(&run), vec![dead.clone()]);
+        assert!(run.join("old").exists() && !run.join("new").exists());
+        assert!(live.exists() && !dead.exists());
     }
 }

@@ -23,7 +23,10 @@ pub mod stats;
 pub mod tier;
 pub mod token;
 
-pub use atomic::{partial_path, remove_stale_partials, replace_atomically, write_atomic};
+pub use atomic::{
+    SetAside, partial_path, remove_stale_partials, replace_atomically, restore_stale_set_asides,
+    write_atomic,
+};
 pub use config::{
     HeadKind, Method, ModelConfig, Normalization, Preset, Schedule, TrainConfig, input_mask,
 };

@@ -23,11 +23,14 @@ pub struct DemoRecord {
     pub next_obs: Vec<(String, Array2<f64>)>,
 }
 
-/// Writes a robomimic file to `<path>.partial` and renames it to `path` on [`finish`](Self::finish).
-/// Dropped unfinished, it removes the partial file, so nothing half-written is left behind.
+/// Writes a robomimic file under a temporary name beside `path` (`.<stem>.partial-<pid>.hdf5`)
+/// and renames it to `path` on [`finish`](Self::finish). Dropped unfinished, it removes the
+/// partial file, so nothing half-written is left behind; those of killed processes are removed
+/// when the next writer of the same path starts ([`stale_removed`](Self::stale_removed)).
 pub struct RobomimicWriter {
     path: PathBuf,
     partial: PathBuf,
+    stale_removed: Vec<PathBuf>,
     file: Option<hdf5::File>,
     total: i64,
     compress: bool,
@@ -43,9 +46,8 @@ impl RobomimicWriter {
                 "already exists (pass --overwrite to replace it)",
             ));
         }
-        let mut partial = path.clone().into_os_string();
-        partial.push(".partial");
-        let partial = PathBuf::from(partial);
+        let stale_removed = dtpipe_core::remove_stale_partials(&path);
+        let partial = dtpipe_core::partial_path(&path);
         let file = hdf5::File::create(&partial)
             .map_err(|e| DataError::file(&partial, format!("cannot create: {e}")))?;
         file.create_group("data")
@@ -53,10 +55,16 @@ impl RobomimicWriter {
         Ok(Self {
             path,
             partial,
+            stale_removed,
             file: Some(file),
             total: 0,
             compress: false,
         })
+    }
+
+    /// The temporary files of processes no longer running that `create` removed.
+    pub fn stale_removed(&self) -> &[PathBuf] {
+        &self.stale_removed
     }
 
     /// Gzip-compresses `obs` and `next_obs`, as robomimic's conversion script can.
@@ -185,5 +193,25 @@ impl Drop for RobomimicWriter {
             drop(file);
             let _ = std::fs::remove_file(&self.partial);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_killed_writers_partial_file_is_removed_by_the_next_one_and_nothing_is_left() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("lift_ph.hdf5");
+        // pid 4194305 is above Linux's pid_max limit, so no process has it.
+        let dead = tmp.path().join(".lift_ph.partial-4194305.hdf5");
+        std::fs::write(&dead, b"half a file").unwrap();
+        let writer = RobomimicWriter::create(&path, false).unwrap();
+        assert_eq!(writer.stale_removed(), std::slice::from_ref(&dead));
+        assert!(!dead.exists());
+        assert!(writer.partial.exists() && !path.exists());
+        drop(writer);
+        assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 0);
     }
 }

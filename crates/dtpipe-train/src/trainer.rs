@@ -331,6 +331,40 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
     let _turn = ONE_RUN_AT_A_TIME
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
+    for stale in dtpipe_core::restore_stale_set_asides(&opts.out) {
+        tracing::warn!(
+            "{}: a replacement of it by a process no longer running never finished; the run it \
+             replaced is back (from {})",
+            opts.out.display(),
+            stale.display()
+        );
+    }
+    // `--overwrite` of an existing run: the old run is set aside, not deleted, until the new one
+    // is complete (finished, or stopped with its checkpoint); a failure puts it back.
+    let replacing = !opts.resume
+        && opts.overwrite
+        && opts.out.join(CONFIG_FILE).exists()
+        && opts.train.validate().is_ok();
+    let aside = if replacing {
+        Some(dtpipe_core::SetAside::new(&opts.out)?)
+    } else {
+        None
+    };
+    let result = train_into(opts);
+    match (aside, &result) {
+        (Some(aside), Ok(_)) => aside.commit()?,
+        (Some(aside), Err(_)) => aside.restore().with_context(|| {
+            format!(
+                "the new run failed and the old one could not be put back in {}",
+                opts.out.display()
+            )
+        })?,
+        (None, _) => {}
+    }
+    result
+}
+
+fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
     opts.train.validate()?;
     if opts.threads > 0 {
         tch::set_num_threads(opts.threads as i32);

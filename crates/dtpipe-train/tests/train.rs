@@ -301,6 +301,29 @@ fn bad_data_and_config_are_refused() {
     let e = error_of(&options(&data, run.clone(), Method::Dt, 3, 5));
     assert!(e.contains("--resume") && e.contains("--overwrite"), "{e}");
 
+    // --overwrite keeps the old run until the new one is complete: a new run that fails (no
+    // windows for K = 7) puts it back as it was, one that finishes replaces it.
+    let before = weights(&run);
+    let mut failing = options(&data, run.clone(), Method::Dt, 7, 5);
+    failing.overwrite = true;
+    let e = error_of(&failing);
+    assert!(e.contains("no windows for context 7"), "{e}");
+    assert_eq!(
+        weights(&run),
+        before,
+        "a failed --overwrite changed the old run"
+    );
+    let mut replacing = options(&data, run.clone(), Method::Dt, 3, 10);
+    replacing.overwrite = true;
+    assert_eq!(train(&replacing).unwrap().step, 10);
+    assert_eq!(RunConfig::load(&run).unwrap().train.steps, 10);
+    let leftovers: Vec<String> = std::fs::read_dir(tmp.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.'))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+
     // Resuming on another dataset (a different manifest) is refused.
     let other_dir = tmp.path().join("other");
     std::fs::create_dir_all(&other_dir).unwrap();
