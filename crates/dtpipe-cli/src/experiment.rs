@@ -127,3 +127,61 @@ pub fn run(args: Args) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every shipped experiment file loads, plans, and every stage line parses as this CLI's.
+    #[test]
+    fn the_shipped_experiments_plan_valid_stages() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../pipelines");
+        let mut seen = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let text = std::fs::read_to_string(&path).unwrap();
+            if path.extension().is_none_or(|e| e != "toml") || !text.contains("[[method]]") {
+                continue;
+            }
+            let experiment = Experiment::load(&path).unwrap_or_else(|e| panic!("{e:#}"));
+            let plan = Plan::new(experiment).unwrap_or_else(|e| panic!("{e:#}"));
+            check_lines(&plan).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+            assert!(!plan.runs.is_empty());
+            seen += 1;
+        }
+        assert!(seen >= 1, "no experiment files in {}", dir.display());
+    }
+
+    #[test]
+    fn a_misspelt_train_flag_is_found_before_anything_runs() {
+        let tmp = tempfile::tempdir().unwrap();
+        let file = tmp.path().join("x.toml");
+        std::fs::write(
+            &file,
+            r#"
+name = "x"
+[[data]]
+tag = "ph"
+collect = { task = "lift", tier = "ph", episodes = 2 }
+[[method]]
+name = "BC"
+method = "bc"
+warmup = 10
+[curve]
+every = 10
+episodes = 1
+seed = 1
+[eval]
+episodes = 1
+seed = 2
+"#,
+        )
+        .unwrap();
+        let plan = Plan::new(Experiment::load(&file).unwrap()).unwrap();
+        let e = format!("{:#}", check_lines(&plan).unwrap_err());
+        assert!(
+            e.contains("--warmup") && e.contains("not a valid stage"),
+            "{e}"
+        );
+    }
+}

@@ -542,7 +542,9 @@ mod tests {
         let mut seen = 0;
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
-            if path.extension().is_some_and(|e| e == "toml") {
+            let text = std::fs::read_to_string(&path).unwrap();
+            // Experiment files (`dtpipe experiment`) are checked by that command's tests.
+            if path.extension().is_some_and(|e| e == "toml") && !text.contains("[[method]]") {
                 let file = read_file(&path).unwrap_or_else(|e| panic!("{e:#}"));
                 assert!(
                     file.data.is_some() && file.out.is_some(),
