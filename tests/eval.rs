@@ -379,3 +379,122 @@ fn ctrl_c_writes_a_partial_report() {
     assert!(finished < 400);
     assert_eq!(res["episodes"].as_array().unwrap().len() as u64, finished);
 }
+
+/// Shards of an evaluation (`--episodes-range`) merge (`--merge`) into exactly the report one
+/// run of all the episodes writes, but for the throughput; shards of other evaluations, gaps
+/// and overlaps are refused.
+#[test]
+fn shards_merge_into_the_report_of_one_run() {
+    let (dir, onnx) = policy();
+    let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let d = |name: &str| dir.path().join("shards").join(name);
+    let eval = |report: &Path, workers: &str, extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--policy",
+            s(onnx),
+            "--episodes",
+            "5",
+            "--workers",
+            workers,
+            "--horizon",
+            "20",
+            "--seed",
+            "4",
+            "--report",
+            s(report),
+        ];
+        args.extend_from_slice(extra);
+        dtpipe_ok(&args);
+    };
+    eval(&d("whole.json"), "2", &[]);
+    // Uneven shards, on other worker counts than the whole run's.
+    eval(&d("a.json"), "1", &["--episodes-range", "0:2"]);
+    eval(&d("b.json"), "2", &["--episodes-range", "2:5"]);
+    let a = read(&d("a.json"));
+    assert_eq!(a["episodes_range"], serde_json::json!([0, 2]));
+    assert_eq!(a["episodes_total"], 5);
+    assert_eq!(a["results"][0]["requested"], 2);
+    dtpipe_ok(&[
+        "eval",
+        "--merge",
+        s(&d("b.json")),
+        s(&d("a.json")),
+        "--report",
+        s(&d("merged.json")),
+    ]);
+    let whole = read(&d("whole.json"));
+    let merged = read(&d("merged.json"));
+    for key in whole.as_object().unwrap().keys() {
+        if !["throughput", "workers", "agent", "policy"].contains(&key.as_str()) {
+            assert_eq!(merged[key], whole[key], "{key}");
+        }
+    }
+    assert!(merged.get("episodes_range").is_none());
+    assert_eq!(merged["workers"], 3);
+    let steps = |r: &Value| r["throughput"]["env_steps"].as_u64().unwrap();
+    assert_eq!(steps(&merged), steps(&a) + steps(&read(&d("b.json"))));
+    assert_eq!(steps(&merged), steps(&whole));
+
+    // Refused: a gap, an overlap, a shard of another seed.
+    let e = dtpipe_err(&[
+        "eval",
+        "--merge",
+        s(&d("b.json")),
+        "--report",
+        s(&d("x.json")),
+    ]);
+    assert!(e.contains("episodes 0..2 are in no shard"), "{e}");
+    let e = dtpipe_err(&[
+        "eval",
+        "--merge",
+        s(&d("a.json")),
+        s(&d("b.json")),
+        s(&d("whole.json")),
+        "--report",
+        s(&d("x.json")),
+    ]);
+    assert!(
+        e.contains("not a shard of the same evaluation") && e.contains("episodes_total"),
+        "{e}"
+    );
+    dtpipe_ok(&[
+        "eval",
+        "--policy",
+        s(onnx),
+        "--episodes",
+        "5",
+        "--workers",
+        "2",
+        "--horizon",
+        "20",
+        "--seed",
+        "5",
+        "--episodes-range",
+        "2:5",
+        "--report",
+        s(&d("c.json")),
+    ]);
+    let e = dtpipe_err(&[
+        "eval",
+        "--merge",
+        s(&d("a.json")),
+        s(&d("c.json")),
+        "--report",
+        s(&d("x.json")),
+    ]);
+    assert!(e.contains("its seed differ"), "{e}");
+    assert!(!d("x.json").exists());
+    let e = dtpipe_err(&[
+        "eval",
+        "--policy",
+        s(onnx),
+        "--episodes",
+        "5",
+        "--episodes-range",
+        "3:7",
+        "--report",
+        s(&d("x.json")),
+    ]);
+    assert!(e.contains("goes past --episodes 5"), "{e}");
+}

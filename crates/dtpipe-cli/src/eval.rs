@@ -14,8 +14,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The ONNX policy from `dtpipe export-onnx`. Required unless --scripted.
-    #[arg(long, required_unless_present = "scripted")]
+    /// The ONNX policy from `dtpipe export-onnx`. Required unless --scripted or --merge.
+    #[arg(long, required_unless_present_any = ["scripted", "merge"])]
     policy: Option<PathBuf>,
     /// Evaluate the scripted collection controllers instead of a policy: the env's reference
     /// score. Needs --task.
@@ -32,6 +32,16 @@ pub struct Args {
     /// Episodes (per target return).
     #[arg(long, default_value_t = 50)]
     episodes: usize,
+    /// Run only episodes A..B of the --episodes (A inclusive, B exclusive): one shard of an
+    /// evaluation, merged later with --merge. Seeds follow the episode index, so the shards'
+    /// episodes are the whole run's [default: all].
+    #[arg(long, value_name = "A:B", value_parser = parse_range)]
+    episodes_range: Option<std::ops::Range<usize>>,
+    /// Instead of evaluating: merge these shard reports into --report, the report one run of
+    /// all their episodes would have written (refused unless they are shards of one
+    /// evaluation that together cover every episode once).
+    #[arg(long, num_args = 1.., value_name = "REPORT", conflicts_with_all = ["policy", "scripted", "episodes_range", "sweep_rtg"])]
+    merge: Vec<PathBuf>,
     /// Env worker processes stepped concurrently (each ~750 MB).
     #[arg(long, default_value_t = 8)]
     workers: usize,
@@ -98,6 +108,41 @@ impl From<TaskArg> for Task {
     }
 }
 
+/// `A:B` with A < B.
+fn parse_range(text: &str) -> Result<std::ops::Range<usize>, String> {
+    let (a, b) = text
+        .split_once(':')
+        .ok_or_else(|| format!("`{text}`: expected A:B (e.g. 0:100)"))?;
+    let parse = |s: &str| {
+        s.trim()
+            .parse::<usize>()
+            .map_err(|_| format!("`{text}`: `{s}` is not a whole number"))
+    };
+    let (a, b) = (parse(a)?, parse(b)?);
+    if a >= b {
+        return Err(format!("`{text}`: the range is empty (A must be below B)"));
+    }
+    Ok(a..b)
+}
+
+fn merge(args: &Args) -> Result<()> {
+    let reports = args
+        .merge
+        .iter()
+        .map(|p| dtpipe_eval::Report::read(p))
+        .collect::<Result<Vec<_>>>()?;
+    let names: Vec<String> = args.merge.iter().map(|p| p.display().to_string()).collect();
+    let merged = dtpipe_eval::report::merge(&reports, &names)?;
+    merged.write(&args.report)?;
+    print!("{}", merged.table());
+    println!(
+        "report: {} (merged from {} shards)",
+        args.report.display(),
+        reports.len()
+    );
+    Ok(())
+}
+
 pub fn run(args: Args) -> Result<()> {
     ensure!(
         args.timeout.is_finite() && args.timeout > 0.0,
@@ -112,6 +157,18 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(parent) = args.report.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent)
             .with_context(|| format!("cannot create {}", parent.display()))?;
+    }
+    if !args.merge.is_empty() {
+        return merge(&args);
+    }
+    if let Some(range) = &args.episodes_range {
+        ensure!(
+            range.end <= args.episodes,
+            "--episodes-range {}:{} goes past --episodes {}",
+            range.start,
+            range.end,
+            args.episodes
+        );
     }
     let plot_path = args.sweep_rtg.as_ref().map(|_| {
         args.plot
@@ -145,6 +202,7 @@ pub fn run(args: Args) -> Result<()> {
         python,
         workers: args.workers,
         episodes: args.episodes,
+        shard: args.episodes_range.clone(),
         horizon: args.horizon,
         seed: args.seed,
         task: args.task.map(Task::from),

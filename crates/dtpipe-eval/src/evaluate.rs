@@ -41,6 +41,9 @@ pub struct EvalPlan {
     /// Target returns, each with the label it was asked for (`p95`, `350`).
     pub targets: Vec<(String, f32)>,
     pub episodes: usize,
+    /// Run only these episode indices of the `episodes` (one shard of a larger evaluation;
+    /// `None`: all). Seeds and sampling follow the index, so shards merge into the whole.
+    pub shard: Option<std::ops::Range<usize>>,
     pub horizon: usize,
     pub seed: u64,
     pub reward: RewardSpec,
@@ -49,15 +52,30 @@ pub struct EvalPlan {
 }
 
 impl EvalPlan {
+    /// The episode indices this run covers.
+    pub fn range(&self) -> std::ops::Range<usize> {
+        self.shard.clone().unwrap_or(0..self.episodes)
+    }
+
+    /// Episodes per target in this run.
+    pub fn per_target(&self) -> usize {
+        self.range().len()
+    }
+
     pub fn jobs(&self) -> usize {
-        self.targets.len() * self.episodes
+        self.targets.len() * self.per_target()
+    }
+
+    /// The episode index (seed index) of `job`.
+    pub fn episode_of(&self, job: usize) -> usize {
+        self.range().start + job % self.per_target()
     }
 
     fn start(&self, job: usize) -> EpisodeStart {
         EpisodeStart {
             job,
-            seed: eval_seed(self.seed, job % self.episodes),
-            target_return: self.targets[job / self.episodes].1,
+            seed: eval_seed(self.seed, self.episode_of(job)),
+            target_return: self.targets[job / self.per_target()].1,
         }
     }
 }
@@ -135,8 +153,16 @@ pub fn evaluate(
     stop: &AtomicBool,
     progress: &mut dyn FnMut(&Progress),
 ) -> Result<Outcome> {
-    if plan.episodes == 0 || plan.targets.is_empty() {
+    if plan.per_target() == 0 || plan.targets.is_empty() {
         bail!("nothing to evaluate: no episodes or no target returns");
+    }
+    if plan.range().end > plan.episodes {
+        bail!(
+            "episodes {}..{} are not among the {} episodes",
+            plan.range().start,
+            plan.range().end,
+            plan.episodes
+        );
     }
     if plan.horizon == 0 {
         bail!("the horizon must be at least one step");
@@ -330,7 +356,7 @@ impl Books {
                 if step.success || run.steps >= plan.horizon {
                     let conditioned = agent.rtg(slot).is_some();
                     rows[run.start.job] = Some(EpisodeRow {
-                        episode: run.start.job % plan.episodes,
+                        episode: plan.episode_of(run.start.job),
                         seed: run.start.seed,
                         success: step.success,
                         steps: run.steps,

@@ -64,6 +64,8 @@ pub struct EvalOptions {
     pub workers: usize,
     /// Episodes per target return.
     pub episodes: usize,
+    /// Run only these episode indices (a shard; see [`report::merge`]).
+    pub shard: Option<std::ops::Range<usize>>,
     pub horizon: usize,
     pub seed: u64,
     /// The task the caller expects; an error if the policy's env is another.
@@ -221,6 +223,7 @@ pub fn run(
             let plan = EvalPlan {
                 targets,
                 episodes: opts.episodes,
+                shard: opts.shard.clone(),
                 horizon: opts.horizon,
                 seed: opts.seed,
                 reward,
@@ -264,6 +267,7 @@ pub fn run(
             let plan = EvalPlan {
                 targets: vec![("none".into(), f32::NAN)],
                 episodes: opts.episodes,
+                shard: opts.shard.clone(),
                 horizon: opts.horizon,
                 seed: opts.seed,
                 reward: RewardSpec::default(),

@@ -13,7 +13,8 @@ use crate::evaluate::{EpisodeRow, EvalPlan, Outcome};
 use crate::stats::{Z95, wilson_interval};
 
 pub const REPORT_FORMAT: &str = "dtpipe-eval-report";
-pub const REPORT_FORMAT_VERSION: u32 = 1;
+/// 2: shards (`episodes_range`, `episodes_total`) and the policy file's sha256.
+pub const REPORT_FORMAT_VERSION: u32 = 2;
 
 /// What was evaluated.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -123,6 +124,12 @@ pub struct Report {
     pub env_args: Value,
     pub horizon: usize,
     pub seed: u64,
+    /// `[first, end)` of the episode indices when this report is one shard of an evaluation of
+    /// `episodes_total` episodes (`dtpipe eval --episodes-range`); absent for a whole one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episodes_range: Option<[usize; 2]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episodes_total: Option<usize>,
     pub workers: usize,
     pub reward: RewardSpec,
     /// One entry per target return evaluated (exactly one without a sweep).
@@ -150,8 +157,8 @@ impl Report {
             .iter()
             .enumerate()
             .map(|(t, (label, value))| {
-                let rows: Vec<EpisodeRow> = outcome.rows
-                    [t * plan.episodes..(t + 1) * plan.episodes]
+                let per = plan.per_target();
+                let rows: Vec<EpisodeRow> = outcome.rows[t * per..(t + 1) * per]
                     .iter()
                     .flatten()
                     .cloned()
@@ -160,7 +167,7 @@ impl Report {
                     label.clone(),
                     // NaN: the agent conditions on no return (scripted, behaviour cloning).
                     value.is_finite().then_some(*value),
-                    plan.episodes,
+                    per,
                     rows,
                 )
             })
@@ -178,6 +185,8 @@ impl Report {
             env_args: ctx.env_args,
             horizon: plan.horizon,
             seed: plan.seed,
+            episodes_range: plan.shard.as_ref().map(|r| [r.start, r.end]),
+            episodes_total: plan.shard.as_ref().map(|_| plan.episodes),
             workers: ctx.workers,
             reward: plan.reward,
             results,
@@ -269,10 +278,152 @@ impl Report {
     }
 }
 
+/// The reports of the shards of one evaluation (`dtpipe eval --episodes-range`) as the report
+/// one run of all its episodes would have written: the same rows in episode order, the same
+/// rates and intervals. The throughput and fault counts sum over the shards (wall time and env
+/// steps add up; the rate is the sum of the shards' rates, as when they run side by side); the
+/// worker count is the shards' total. Refused: incomplete shards, shards of different
+/// policies, targets, envs, seeds, horizons or reward specs, and shards that overlap or leave
+/// episodes out. `names` label the reports in errors.
+pub fn merge(reports: &[Report], names: &[String]) -> Result<Report> {
+    use anyhow::{bail, ensure};
+    ensure!(!reports.is_empty(), "nothing to merge");
+    ensure!(reports.len() == names.len(), "one name per report");
+    let first = &reports[0];
+    // What must be equal: everything that describes the evaluation rather than its outcome.
+    let identity = |r: &Report| -> Value {
+        let mut policy = r.policy.clone();
+        if let Some(p) = policy.as_object_mut() {
+            p.remove("path");
+        }
+        let targets: Vec<Value> = r
+            .results
+            .iter()
+            .map(|t| json!([t.target, t.target_rtg]))
+            .collect();
+        json!({
+            "agent": [r.agent.kind, r.agent.selection, r.agent.skill],
+            "policy": policy,
+            "task": r.task,
+            "env_source": r.env_source,
+            "env_args": r.env_args,
+            "horizon": r.horizon,
+            "seed": r.seed,
+            "reward": r.reward,
+            "targets": targets,
+            "episodes_total": r.episodes_total,
+        })
+    };
+    let want = identity(first);
+    for (r, name) in reports.iter().zip(names) {
+        ensure!(
+            r.format == REPORT_FORMAT,
+            "{name}: not a dtpipe eval report"
+        );
+        ensure!(
+            r.format_version == REPORT_FORMAT_VERSION,
+            "{name}: report format v{} (this dtpipe merges v{REPORT_FORMAT_VERSION}; rerun that \
+             shard)",
+            r.format_version
+        );
+        ensure!(
+            r.complete,
+            "{name}: an incomplete report (the shard was stopped early)"
+        );
+        let got = identity(r);
+        if got != want {
+            let differs: Vec<&str> = want
+                .as_object()
+                .expect("an object")
+                .iter()
+                .filter(|(k, v)| got.get(k.as_str()) != Some(v))
+                .map(|(k, _)| k.as_str())
+                .collect();
+            bail!(
+                "{name} is not a shard of the same evaluation as {}: its {} differ",
+                names[0],
+                differs.join(", ")
+            );
+        }
+    }
+    // The shards must tile 0..total.
+    let total = first.episodes_total.unwrap_or(first.results[0].requested);
+    let mut ranges: Vec<([usize; 2], &str)> = reports
+        .iter()
+        .zip(names)
+        .map(|(r, n)| {
+            (
+                r.episodes_range.unwrap_or([0, r.results[0].requested]),
+                n.as_str(),
+            )
+        })
+        .collect();
+    ranges.sort();
+    let mut next = 0;
+    for ([a, b], name) in &ranges {
+        if *a < next {
+            bail!("{name} covers episodes {a}..{b}, which overlap another shard's (up to {next})");
+        }
+        if *a > next {
+            bail!("episodes {next}..{a} are in no shard (next is {name}, from {a})");
+        }
+        next = *b;
+    }
+    if next != total {
+        bail!("episodes {next}..{total} of the {total} are in no shard");
+    }
+    let results = (0..first.results.len())
+        .map(|t| {
+            let mut rows: Vec<EpisodeRow> = reports
+                .iter()
+                .flat_map(|r| r.results[t].episodes.iter().cloned())
+                .collect();
+            rows.sort_by_key(|e| e.episode);
+            let head = &first.results[t];
+            TargetResult::new(head.target.clone(), head.target_rtg, total, rows)
+        })
+        .collect();
+    let sum = |f: &dyn Fn(&Report) -> f64| reports.iter().map(f).sum::<f64>();
+    let wall_s = sum(&|r| r.throughput.wall_s);
+    let env_steps = reports.iter().map(|r| r.throughput.env_steps).sum();
+    let policy_s = sum(&|r| r.throughput.policy_share * r.throughput.wall_s);
+    let act_calls = sum(&|r| {
+        let t = &r.throughput;
+        if t.policy_ms_per_step > 0.0 {
+            1e3 * t.policy_share * t.wall_s / t.policy_ms_per_step
+        } else {
+            0.0
+        }
+    });
+    Ok(Report {
+        episodes_range: None,
+        episodes_total: None,
+        workers: reports.iter().map(|r| r.workers).sum(),
+        results,
+        throughput: Throughput {
+            wall_s,
+            env_steps,
+            env_steps_per_s: sum(&|r| r.throughput.env_steps_per_s),
+            policy_ms_per_step: if act_calls > 0.0 {
+                1e3 * policy_s / act_calls
+            } else {
+                0.0
+            },
+            policy_share: if wall_s > 0.0 { policy_s / wall_s } else { 0.0 },
+        },
+        faults: Faults {
+            retries: reports.iter().map(|r| r.faults.retries).sum(),
+            restarts: reports.iter().map(|r| r.faults.restarts).sum(),
+        },
+        ..first.clone()
+    })
+}
+
 /// The policy's metadata as report JSON.
 pub fn policy_json(meta: &PolicyMeta, path: &Path) -> Value {
     json!({
         "path": path.display().to_string(),
+        "sha256": sha256_of(path),
         "dtpipe_version": meta.dtpipe_version,
         "trained_with": meta.trained_with,
         "method": meta.method,
@@ -290,6 +441,20 @@ pub fn policy_json(meta: &PolicyMeta, path: &Path) -> Value {
         "manifest_sha256": meta.manifest_sha256,
         "opset": meta.opset,
     })
+}
+
+/// The policy file's sha256 (what tells two checkpoints of one run apart; `null` if unreadable).
+fn sha256_of(path: &Path) -> Value {
+    use sha2::{Digest, Sha256};
+    match std::fs::read(path) {
+        Ok(bytes) => Value::String(
+            Sha256::digest(&bytes)
+                .iter()
+                .map(|b| format!("{b:02x}"))
+                .collect(),
+        ),
+        Err(_) => Value::Null,
+    }
 }
 
 /// An f32 as the f64 with the same shortest decimal form (469.7, not 469.70001220703125), so

@@ -86,6 +86,7 @@ fn each_slot_steps_its_own_env_with_its_own_actions() {
     let plan = EvalPlan {
         targets: vec![("none".into(), f32::NAN)],
         episodes: 5,
+        shard: None,
         horizon: 30,
         seed: 1,
         reward: RewardSpec::default(),

@@ -28,6 +28,7 @@ fn options(episodes: usize, faults: Vec<InjectedFault>) -> EvalOptions {
         python: venv_python(),
         workers: 2,
         episodes,
+        shard: None,
         horizon: 120,
         seed: 5,
         task: Some(Task::Lift),
