@@ -5,11 +5,12 @@
 #   1. system packages: HDF5 (Debian's libhdf5-dev + pkg-config, which the hdf5-metno crate
 #      links), gcc, python3-venv;
 #   2. the Python virtual environment for the simulator side (python/requirements.txt);
-#   3. libtorch 2.13.0 for tch, CPU-only, from PyPI's torch wheel (see README "libtorch").
+#   3. libtorch 2.13.0 for tch, CPU-only, from PyPI's torch wheel (see README "libtorch");
+#   4. the runtime's Python wheel (crates/dtpipe-py, built by maturin), installed into the venv.
 #
 # Everything downloaded lives under $DTPIPE_CACHE (default ~/.cache/dtpipe) and is linked into
 # the repository as .deps/libtorch and .venv, which .cargo/config.toml and dtpipe look for.
-# Set DTPIPE_SKIP_LIBTORCH=1 or DTPIPE_SKIP_VENV=1 to leave a piece out.
+# Set DTPIPE_SKIP_LIBTORCH=1, DTPIPE_SKIP_VENV=1 or DTPIPE_SKIP_WHEEL=1 to leave a piece out.
 set -euo pipefail
 
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -91,5 +92,35 @@ else
   say "libtorch installed ($(du -sh "$torch_dir" | cut -f1))"
 fi
 [ -d "$torch_dir/torch" ] && ln -sfn "$torch_dir/torch" "$repo/.deps/libtorch"
+
+# --- 4. The runtime's Python wheel ------------------------------------------------------------
+# Built once per source state of the crates it compiles (kept in $cache/wheel-<hash>, linked as
+# .deps/wheels), installed into the venv when the venv lacks that build.
+if [ "${DTPIPE_SKIP_WHEEL:-0}" = 1 ] || [ "${DTPIPE_SKIP_VENV:-0}" = 1 ]; then
+  say "runtime wheel skipped"
+else
+  wheel_hash=$(cd "$repo" && find Cargo.toml Cargo.lock crates/dtpipe-py crates/dtpipe-runtime \
+      crates/dtpipe-core -type f ! -path '*/target/*' | LC_ALL=C sort | xargs sha256sum \
+      | sha256sum | cut -c1-16)
+  wheels="$cache/wheel-$wheel_hash"
+  if [ -f "$wheels/.complete" ]; then
+    say "runtime wheel found in $wheels"
+  else
+    say "building the runtime's Python wheel (maturin, release; a few minutes once)"
+    rm -rf "$wheels.partial"
+    (cd "$repo" && "$repo/.venv/bin/maturin" build --release --quiet \
+        -m crates/dtpipe-py/Cargo.toml -i "$repo/.venv/bin/python" --out "$wheels.partial")
+    touch "$wheels.partial/.complete"
+    rm -rf "$wheels"
+    mv "$wheels.partial" "$wheels"
+  fi
+  ln -sfn "$wheels" "$repo/.deps/wheels"
+  if [ ! -f "$venv/.wheel-$wheel_hash" ]; then
+    "$repo/.venv/bin/python" -m pip install -q --no-deps --force-reinstall "$wheels"/dtpipe_runtime-*.whl
+    rm -f "$venv"/.wheel-*
+    touch "$venv/.wheel-$wheel_hash"
+    say "runtime wheel installed into the venv"
+  fi
+fi
 
 say "done"

@@ -1,6 +1,7 @@
 //! `dtpipe`: the command line over dtpipe's stage crates. Each subcommand parses its flags and
 //! calls into a library crate; no pipeline logic lives here.
 
+mod act;
 mod collect;
 mod eval;
 mod experiment;
@@ -45,6 +46,9 @@ enum Command {
     /// Run an exported policy (or the scripted controllers) in robosuite on N envs at once and
     /// write a report with the success rate and its 95% interval.
     Eval(eval::Args),
+    /// Run recorded observation sequences through a policy and write its actions as JSON (to
+    /// check another runtime against this one, or to inspect a policy on logged data).
+    Act(act::Args),
     /// Run a declarative experiment (pipelines/*.toml): every stage for every method and seed,
     /// skipping what is done, then results/<name>/ with the table and figures.
     Experiment(experiment::Args),
@@ -99,6 +103,7 @@ fn main() -> ExitCode {
         Command::ExportOnnx(args) => export::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Experiment(args) => experiment::run(args),
+        Command::Act(args) => act::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

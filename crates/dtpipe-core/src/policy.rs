@@ -34,8 +34,9 @@ pub struct PolicySchedule {
     pub checkpoint_step: Option<u64>,
 }
 
-/// What a policy's metadata says about it.
-#[derive(Debug, Clone, PartialEq)]
+/// What a policy's metadata says about it. Serialized (for the Python wheel's `metadata` dict)
+/// with these field names; the ONNX file itself carries [`PolicyMeta::to_props`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct PolicyMeta {
     pub format_version: u32,
     /// The dtpipe that exported it, and the one that trained it.
