@@ -190,6 +190,17 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
     assert_eq!(collected.len(), 2, "{collected:?}");
     let before: Vec<_> = collected.iter().map(|p| mtime(p)).collect();
 
+    // The table of what is finished, without running anything.
+    let report = ok(experiment(&file).arg("--report-only").output().unwrap());
+    assert!(!report.contains("run      "), "{report}");
+    let partial = results(&broken);
+    assert_eq!(partial["complete"], false);
+    let md = std::fs::read_to_string(broken.join("results/results.md")).unwrap();
+    assert!(
+        md.contains("pending") && md.contains("Not every stage is done"),
+        "{md}"
+    );
+
     let rerun = ok(experiment(&file).output().unwrap());
     assert!(
         rerun.contains("done     collect  ph")

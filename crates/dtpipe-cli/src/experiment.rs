@@ -20,6 +20,10 @@ pub struct Args {
     /// Print every stage, whether it is done, and the estimated CPU time of what is left.
     #[arg(long)]
     dry_run: bool,
+    /// Run nothing: write results/<name>/ from the stages finished so far (safe while another
+    /// `dtpipe experiment` of the same file runs).
+    #[arg(long, conflicts_with = "dry_run")]
+    report_only: bool,
     /// Work directory for stage outputs [default: the file's `work`, else
     /// out/experiments/<name>].
     #[arg(long)]
@@ -95,6 +99,7 @@ pub fn run(args: Args) -> Result<()> {
     };
     let opts = RunOptions {
         dry_run: args.dry_run,
+        report_only: args.report_only,
         command: format!("dtpipe experiment {}", args.file.display()),
     };
     let mut log = |line: &str| eprintln!("{line}");
@@ -102,6 +107,11 @@ pub fn run(args: Args) -> Result<()> {
     let dir = plan.experiment.results_dir();
     match outcome {
         Outcome::Planned => {}
+        Outcome::Complete if args.report_only => println!(
+            "{}: the finished stages' results in {}",
+            plan.experiment.name,
+            dir.join("results.md").display()
+        ),
         Outcome::Complete => {
             let complete = results.as_ref().is_some_and(|r| r.complete);
             println!(

@@ -25,6 +25,9 @@ pub trait Executor {
 pub struct RunOptions {
     /// Print the plan and the estimated CPU time of what is left; run nothing.
     pub dry_run: bool,
+    /// Run nothing; write the results directory from what is finished (e.g. while another
+    /// invocation is still running the grid).
+    pub report_only: bool,
     /// The command line that runs the experiment, for the results' header.
     pub command: String,
 }
@@ -381,6 +384,11 @@ pub fn run(
             log(&line);
         }
         return Ok((Outcome::Planned, None));
+    }
+    if opts.report_only {
+        let results = results::gather(plan, &timings)?;
+        results.write(plan, &plan.experiment.results_dir(), &opts.command)?;
+        return Ok((Outcome::Complete, Some(results)));
     }
     let mut runner = Runner {
         plan,
