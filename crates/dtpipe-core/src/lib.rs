@@ -36,7 +36,9 @@ pub use policy::{INPUTS, POLICY_FORMAT, POLICY_FORMAT_VERSION, PolicyMeta, Polic
 pub use reward::{
     BonusMode, RewardKind, RewardSpec, RewardTracker, ShapedEpisode, SuccessSignal, return_to_go,
 };
-pub use run::{DataInfo, MetricsRow, ObsKey, RunConfig, checkpoint_path, kept_checkpoint};
+pub use run::{
+    DataInfo, MetricsRow, ObsKey, RunConfig, checkpoint_path, kept_checkpoint, read_metrics,
+};
 pub use stats::{FeatureStats, percentile, percentiles_0_to_100};
 pub use tier::Tier;
 pub use token::{PrevActionRule, write_concatenated_token, write_token};

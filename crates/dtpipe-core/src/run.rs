@@ -55,6 +55,28 @@ pub struct MetricsRow {
     pub data_wait: f64,
 }
 
+/// The rows of a run's `metrics.jsonl`, oldest first (none before the first is logged).
+pub fn read_metrics(run: &Path) -> Result<Vec<MetricsRow>, ContractError> {
+    let path = run.join(METRICS_FILE);
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let text = std::fs::read_to_string(&path).map_err(|source| ContractError::Read {
+        path: path.clone(),
+        source,
+    })?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| {
+            serde_json::from_str(l).map_err(|source| ContractError::Parse {
+                path: path.clone(),
+                what: "metrics file (one JSON row per line)",
+                source,
+            })
+        })
+        .collect()
+}
+
 /// One observation key and where it sits in the concatenated obs vector.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ObsKey {

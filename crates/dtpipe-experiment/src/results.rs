@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use dtpipe_core::MetricsRow;
+use dtpipe_core::{MetricsRow, read_metrics};
 use dtpipe_eval::stats::{Z95, wilson_interval};
 use serde::{Deserialize, Serialize};
 
@@ -144,19 +144,6 @@ fn val_loss_at(rows: &[MetricsRow], step: u64) -> Option<f64> {
         .filter(|r| r.step <= step)
         .filter_map(|r| r.val_loss)
         .next_back()
-}
-
-fn read_metrics(run: &Path) -> Result<Vec<MetricsRow>> {
-    let path = run.join(dtpipe_core::run::METRICS_FILE);
-    if !path.exists() {
-        return Ok(Vec::new());
-    }
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("cannot read {}", path.display()))?;
-    text.lines()
-        .filter(|l| !l.trim().is_empty())
-        .map(|l| serde_json::from_str(l).with_context(|| format!("{}: bad line", path.display())))
-        .collect()
 }
 
 fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedResult, [f64; 2])> {

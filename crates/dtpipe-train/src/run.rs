@@ -13,6 +13,7 @@ use anyhow::{Context, Result, bail};
 pub use dtpipe_core::run::{
     CHECKPOINT_DIR, CONFIG_FILE, DataInfo, METRICS_FILE, MODEL_PREFIX, MetricsRow, PLOT_FILE,
     RUN_FORMAT, RUN_FORMAT_VERSION, RunConfig, STEP_TENSOR, checkpoint_path, kept_checkpoint,
+    read_metrics,
 };
 use dtpipe_core::{replace_atomically, write_atomic};
 use tch::{Kind, Tensor, nn};
@@ -107,23 +108,6 @@ pub fn load_trainer_state(tensors: &HashMap<String, Tensor>, path: &Path) -> Res
             .to_kind(Kind::Double)
             .double_value(&[0]),
     })
-}
-
-pub fn read_metrics(run: &Path) -> Result<Vec<MetricsRow>> {
-    let path = run.join(METRICS_FILE);
-    if !path.exists() {
-        return Ok(Vec::new());
-    }
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("cannot read {}", path.display()))?;
-    text.lines()
-        .filter(|l| !l.trim().is_empty())
-        .enumerate()
-        .map(|(i, l)| {
-            serde_json::from_str(l)
-                .with_context(|| format!("{}: line {} is not a metrics row", path.display(), i + 1))
-        })
-        .collect()
 }
 
 /// Appends rows to `metrics.jsonl`, flushing each so a crash loses at most one.
