@@ -39,7 +39,7 @@ pub struct Args {
     episodes_range: Option<std::ops::Range<usize>>,
     /// Instead of evaluating: merge these shard reports into --report, the report one run of
     /// all their episodes would have written (refused unless they are shards of one
-    /// evaluation that together cover every episode once).
+    /// evaluation that together cover every episode once) [default: none: evaluate].
     #[arg(long, num_args = 1.., value_name = "REPORT", conflicts_with_all = ["policy", "scripted", "episodes_range", "sweep_rtg"])]
     merge: Vec<PathBuf>,
     /// Env worker processes stepped concurrently (each ~750 MB).
