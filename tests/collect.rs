@@ -4,7 +4,7 @@
 mod common;
 
 use std::collections::BTreeSet;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Mutex;
 
 use common::{dtpipe, dtpipe_err, dtpipe_ok, s};
@@ -13,15 +13,6 @@ use dtpipe_train::data::{DataPlan, EpisodeFilter, Loader};
 
 /// Each collect starts simulator processes (~750 MB, seconds each): one test at a time.
 static SIM: Mutex<()> = Mutex::new(());
-
-fn require_venv() {
-    let venv = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
-    assert!(
-        venv.is_file(),
-        "these tests need the simulator venv at {}: run `bash scripts/setup.sh` first",
-        venv.display()
-    );
-}
 
 fn keys(file: &RobomimicFile, demo: &str) -> Vec<String> {
     file.obs_keys(demo)
@@ -65,7 +56,7 @@ fn prev_action_nonzero_share(ds: &Path) -> f64 {
 
 #[test]
 fn ph_lift_collects_reads_preprocesses_and_replays() {
-    require_venv();
+    common::require_venv();
     let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("lift_ph.hdf5");
@@ -210,7 +201,7 @@ fn ph_lift_collects_reads_preprocesses_and_replays() {
 
 #[test]
 fn mh_masks_and_mg_fixed_length_rollouts() {
-    require_venv();
+    common::require_venv();
     let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let mh = dir.path().join("mh.hdf5");
@@ -282,7 +273,7 @@ fn mh_masks_and_mg_fixed_length_rollouts() {
 /// diverged from the one a reset built, before collection stepped in the rebuilt one.
 #[test]
 fn a_can_demo_replays_exactly() {
-    require_venv();
+    common::require_venv();
     let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("can_ph.hdf5");

@@ -15,21 +15,12 @@ use serde_json::Value;
 /// Each evaluation starts simulator processes (~750 MB, seconds each): one test at a time.
 static SIM: Mutex<()> = Mutex::new(());
 
-fn require_venv() {
-    let venv = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
-    assert!(
-        venv.is_file(),
-        "these tests need the simulator venv at {}: run `bash scripts/setup.sh` first",
-        venv.display()
-    );
-}
-
 /// collect (Lift ph 3 + mg 2) → preprocess (K = 1 and 3) → train (4 steps) → export, once per test
 /// binary. Returns the directory and the policy file.
 fn policy() -> &'static (tempfile::TempDir, PathBuf) {
     static POLICY: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
     POLICY.get_or_init(|| {
-        require_venv();
+        common::require_venv();
         let tmp = tempfile::tempdir().unwrap();
         let d = |name: &str| tmp.path().join(name);
         for (tier, n) in [("ph", "3"), ("mg", "2")] {

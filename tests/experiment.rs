@@ -13,15 +13,6 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-fn require_venv() {
-    let venv = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
-    assert!(
-        venv.is_file(),
-        "these tests need the simulator venv at {}: run `bash scripts/setup.sh` first",
-        venv.display()
-    );
-}
-
 fn write_experiment(dir: &Path) -> PathBuf {
     let text = format!(
         r#"
@@ -97,7 +88,7 @@ fn mtime(path: &Path) -> std::time::SystemTime {
 
 #[test]
 fn an_interrupted_experiment_continues_to_the_same_results() {
-    require_venv();
+    common::require_venv();
     let tmp = tempfile::tempdir().unwrap();
     let straight = tmp.path().join("straight");
     let broken = tmp.path().join("broken");

@@ -6,6 +6,16 @@ use std::process::{Command, Output};
 
 use dtpipe_robomimic::synthetic::{self, SyntheticConfig, Tier};
 
+/// Fails the test with what to run when the set-up's simulator venv is missing.
+pub fn require_venv() {
+    let venv = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
+    assert!(
+        venv.is_file(),
+        "these tests need the simulator venv at {}: run `bash scripts/setup.sh` first",
+        venv.display()
+    );
+}
+
 pub fn dtpipe(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_dtpipe"))
         .args(args)

@@ -55,17 +55,14 @@ struct Output {
     actions: Vec<Vec<Vec<f32>>>,
 }
 
+/// A target as `dtpipe eval --target-rtg` takes it (`"p95"`, `"350"`) or a JSON number.
 fn target_of(value: &Option<serde_json::Value>) -> Result<TargetReturn> {
     Ok(match value {
         None => TargetReturn::default(),
         Some(serde_json::Value::Number(n)) => {
             TargetReturn::Fixed(n.as_f64().context("a target number")? as f32)
         }
-        Some(serde_json::Value::String(s)) => TargetReturn::Percentile(
-            s.strip_prefix('p')
-                .and_then(|p| p.parse().ok())
-                .with_context(|| format!("target {s:?}: expected \"p<NN>\" or a number"))?,
-        ),
+        Some(serde_json::Value::String(s)) => dtpipe_eval::TargetSpec::parse(s)?.to_runtime(),
         Some(other) => anyhow::bail!("target {other}: expected \"p<NN>\" or a number"),
     })
 }
@@ -88,14 +85,16 @@ pub fn run(args: Args) -> Result<()> {
     for (i, e) in input.episodes.iter().enumerate() {
         ensure!(
             e.rewards.is_empty() || e.rewards.len() == e.obs.len(),
-            "episode {i}: {} rewards for {} observations",
+            "{}: episode {i}: {} rewards for {} observations",
+            args.input.display(),
             e.rewards.len(),
             e.obs.len()
         );
         contexts.push(
             policy
                 .episode(EpisodeOptions {
-                    target: target_of(&e.target).with_context(|| format!("episode {i}"))?,
+                    target: target_of(&e.target)
+                        .with_context(|| format!("{}: episode {i}", args.input.display()))?,
                     selection: if e.sample {
                         ActionSelection::Sample
                     } else {
@@ -103,7 +102,7 @@ pub fn run(args: Args) -> Result<()> {
                     },
                     seed: e.seed,
                 })
-                .with_context(|| format!("episode {i}"))?,
+                .with_context(|| format!("{}: episode {i}", args.input.display()))?,
         );
     }
     let mut actions: Vec<Vec<Vec<f32>>> = vec![Vec::new(); input.episodes.len()];
@@ -124,7 +123,7 @@ pub fn run(args: Args) -> Result<()> {
             .collect();
         let step = policy
             .act_batch(&mut batch, &obs)
-            .with_context(|| format!("step {t}"))?;
+            .with_context(|| format!("{}: step {t}", args.input.display()))?;
         for ((&i, mut context), action) in live.iter().zip(batch).zip(step) {
             if let Some(&r) = input.episodes[i].rewards.get(t) {
                 context.observe_reward(r)?;

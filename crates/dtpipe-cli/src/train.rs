@@ -492,7 +492,10 @@ pub fn run(args: Args) -> Result<()> {
             .map(Preset::from)
             .or(file.preset)
             .unwrap_or(Preset::Small),
-        context: args.context.or(file.context).unwrap_or(20),
+        context: args
+            .context
+            .or(file.context)
+            .unwrap_or(dtpipe_core::config::DEFAULT_CONTEXT),
         model: ModelOverrides {
             head: args.head.map(HeadKind::from).or(file.head),
             heads: args.heads.or(file.heads),

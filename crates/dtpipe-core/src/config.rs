@@ -289,6 +289,9 @@ pub enum Schedule {
     Cosine,
 }
 
+/// The DT's context length K when none is given (the seed's Lift model).
+pub const DEFAULT_CONTEXT: usize = 20;
+
 /// How the model is trained. Defaults are the seed's.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {

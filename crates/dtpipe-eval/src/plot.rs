@@ -12,7 +12,9 @@ use crate::report::Report;
 
 static FONT: Once = Once::new();
 
-fn register_font() {
+/// Registers the embedded DejaVu Sans as plotters' `sans-serif` (once per process), so figures
+/// need no system fonts.
+pub fn register_font() {
     FONT.call_once(|| {
         // DejaVu Sans is a valid font; failure here would be a packaging bug.
         let _ = plotters::style::register_font(

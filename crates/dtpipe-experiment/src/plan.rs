@@ -181,7 +181,7 @@ pub fn context_of(flags: &Flags) -> Result<(bool, usize)> {
         return Ok((false, 1));
     }
     let k = match flags.get("context") {
-        None => 20,
+        None => dtpipe_core::config::DEFAULT_CONTEXT,
         Some(toml::Value::Integer(k)) if *k >= 1 => *k as usize,
         Some(other) => bail!("context = {other}: expected a positive integer"),
     };

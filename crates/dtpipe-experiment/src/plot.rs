@@ -2,26 +2,13 @@
 //! Fig. 4 shape), and each method's final success with its interval beside the paper's number.
 
 use std::path::Path;
-use std::sync::Once;
 
 use anyhow::{Result, anyhow};
 use plotters::prelude::*;
-use plotters::style::FontStyle;
+
+use dtpipe_eval::plot::register_font;
 
 use crate::results::{ExperimentResults, pooled_at};
-
-static FONT: Once = Once::new();
-
-fn register_font() {
-    FONT.call_once(|| {
-        // DejaVu Sans is a valid font; failure here would be a packaging bug.
-        let _ = plotters::style::register_font(
-            "sans-serif",
-            FontStyle::Normal,
-            dejavu::sans::regular(),
-        );
-    });
-}
 
 fn e(err: impl std::fmt::Display) -> anyhow::Error {
     anyhow!("drawing an experiment figure: {err}")
