@@ -5,14 +5,12 @@ in the recorded observations when set to the recorded states."""
 import json
 import os
 import subprocess
-from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
-DTPIPE = os.environ.get("DTPIPE_BIN", str(REPO / "target" / "debug" / "dtpipe"))
+from dtpipe_cli import DTPIPE
 
 
 @pytest.fixture(scope="module")

@@ -4,9 +4,6 @@ robomimic's own scripts write (h5py, gzip, bytes masks) goes through `dtpipe pre
 
 import hashlib
 import json
-import os
-import subprocess
-from pathlib import Path
 
 import h5py
 import jsonschema
@@ -16,12 +13,7 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
-DTPIPE = os.environ.get("DTPIPE_BIN", str(REPO / "target" / "debug" / "dtpipe"))
-
-
-def dtpipe(*args):
-    subprocess.run([DTPIPE, *map(str, args)], check=True, env={**os.environ, "DTPIPE_LOG": "warn"})
+from dtpipe_cli import REPO, dtpipe
 
 
 @pytest.fixture(scope="module")

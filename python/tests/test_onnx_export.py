@@ -6,9 +6,6 @@ onnx and onnxruntime are in requirements.txt, so the set-up installs them: a mis
 failed import, not a skip."""
 
 import json
-import os
-import subprocess
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,13 +13,8 @@ import pytest
 import onnx
 import onnxruntime as ort
 
-REPO = Path(__file__).resolve().parents[2]
-DTPIPE = os.environ.get("DTPIPE_BIN", str(REPO / "target" / "debug" / "dtpipe"))
+from dtpipe_cli import dtpipe
 TOLERANCE = 1e-4
-
-
-def dtpipe(*args):
-    subprocess.run([DTPIPE, *map(str, args)], check=True, env={**os.environ, "DTPIPE_LOG": "warn"})
 
 
 @pytest.fixture(scope="module")

@@ -8,38 +8,20 @@ import os
 import subprocess
 import sys
 import venv
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import dtpipe_runtime as dr
 
-REPO = Path(__file__).resolve().parents[2]
-DTPIPE = os.environ.get("DTPIPE_BIN", str(REPO / "target" / "debug" / "dtpipe"))
-
-
-def dtpipe(*args):
-    subprocess.run([DTPIPE, *map(str, args)], check=True, env={**os.environ, "DTPIPE_LOG": "warn"})
+from dtpipe_cli import REPO, dtpipe, tiny_policy
 
 
 @pytest.fixture(scope="module")
 def policies(tmp_path_factory):
     """A tiny DT-4 (GMM) and a naive BC (Gaussian), trained on a synthetic set and exported."""
     tmp = tmp_path_factory.mktemp("wheel")
-    dtpipe("synth", "--tier", "mh", "--demos", 8, "--seed", 3, "--output", tmp / "mh.hdf5")
-    dtpipe("preprocess", "--input", tmp / "mh.hdf5", "--output", tmp / "data", "--context", "1,4")
-    out = {}
-    for name, method, k in [("dt", "dt", 4), ("bc", "bc", 1)]:
-        run = tmp / f"run-{name}"
-        dtpipe(
-            "train", "--data", tmp / "data", "--out", run, "--method", method, "--context", k,
-            "--preset", "tiny", "--steps", 30, "--batch", 16, "--warmup-steps", 2,
-            "--eval-every", 30, "--checkpoint-every", 30, "--threads", 1,
-        )
-        dtpipe("export-onnx", "--run", run, "--checkpoint", "last", "--output", tmp / f"{name}.onnx")
-        out[name] = tmp / f"{name}.onnx"
-    return out
+    return {name: tiny_policy(tmp, name, method, k) for name, method, k in [("dt", "dt", 4), ("bc", "bc", 1)]}
 
 
 def episodes_for(policy, n=3, steps=9, seed=0):
