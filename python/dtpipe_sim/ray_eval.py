@@ -168,6 +168,76 @@ def merge_reports(dtpipe, shard_texts, policy_path, report, overwrite=False):
         subprocess.run(cmd, check=True, env={**os.environ, "DTPIPE_LOG": "warn"})
 
 
+class LocalCluster:
+    """A one-node Ray cluster on 127.0.0.1 for tests and benchmarks: `ray start --head --block`
+    in its own session, with its own token and temp dir, stopped (with everything it started)
+    on exit. `env` is what a driver process needs to reach it."""
+
+    def __init__(self, num_cpus=2, startup_s=120):
+        self.num_cpus = num_cpus
+        self.startup_s = startup_s
+
+    def __enter__(self):
+        import secrets
+
+        ray_cli = str(Path(sys.executable).parent / "ray")
+        self.temp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # Ray's socket paths are short
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        self.address = f"127.0.0.1:{port}"
+        self.env = {**os.environ, "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+        self.head = subprocess.Popen(
+            [ray_cli, "start", "--head", "--block", "--port", str(port),
+             "--num-cpus", str(self.num_cpus), "--node-ip-address", "127.0.0.1",
+             "--temp-dir", self.temp, "--include-dashboard", "false", "--disable-usage-stats",
+             "--object-store-memory", str(100 * 2**20)],
+            env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        deadline = time.monotonic() + self.startup_s
+        while subprocess.run([ray_cli, "status", "--address", self.address], env=self.env,
+                             capture_output=True).returncode != 0:
+            if self.head.poll() is not None:
+                self.__exit__(None, None, None)
+                raise RuntimeError("ray start --head exited")
+            if time.monotonic() > deadline:
+                self.__exit__(None, None, None)
+                raise RuntimeError(f"the Ray head did not come up in {self.startup_s} s")
+            time.sleep(1)
+        return self
+
+    def __exit__(self, *exc):
+        if self.head.poll() is None:
+            os.killpg(self.head.pid, signal.SIGTERM)
+            try:
+                self.head.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.head.pid, signal.SIGKILL)
+                self.head.wait()
+        for pid in pids_matching(self.temp):  # anything the cluster started that outlived it
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        shutil.rmtree(self.temp, ignore_errors=True)
+        return False
+
+
+def pids_matching(text):
+    """Processes whose command line contains `text` (Linux /proc), this one excluded."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and int(entry.name) != os.getpid():
+            try:
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if text in cmdline:
+                out.append(int(entry.name))
+    return out
+
+
 def _log(msg):
     print(f"[ray-eval] {msg}", file=sys.stderr, flush=True)
 

@@ -6,74 +6,24 @@ shard that fails for a reason a rerun cannot fix stops the driver with that shar
 
 import json
 import os
-import secrets
-import shutil
 import signal
-import socket
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import pytest
 
 from dtpipe_cli import DTPIPE, dtpipe, lift_policy
-from dtpipe_sim.ray_eval import EvalSpec, shard_ranges
-
-RAY = str(Path(sys.executable).parent / "ray")
-
-
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from dtpipe_sim.ray_eval import EvalSpec, LocalCluster, pids_matching, shard_ranges
 
 
 @pytest.fixture(scope="module")
 def cluster():
-    """A one-node Ray cluster of 2 CPUs with its own token and temp dir; yields the address and
-    the environment a driver needs to reach it."""
-    temp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths have a limit
-    port = free_port()
-    env = {**os.environ, "RAY_AUTH_TOKEN": secrets.token_hex(32), "DTPIPE_BIN": DTPIPE}
-    head = subprocess.Popen(
-        [RAY, "start", "--head", "--block", "--port", str(port), "--num-cpus", "2",
-         "--node-ip-address", "127.0.0.1", "--temp-dir", temp, "--include-dashboard", "false",
-         "--disable-usage-stats", "--object-store-memory", str(100 * 2**20)],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
-    )
-    address = f"127.0.0.1:{port}"
-    deadline = time.monotonic() + 120
-    while subprocess.run([RAY, "status", "--address", address], env=env,
-                         capture_output=True).returncode != 0:
-        assert head.poll() is None, "ray start --head exited"
-        assert time.monotonic() < deadline, "the Ray head did not come up in 120 s"
-        time.sleep(1)
-    yield {"address": address, "env": env, "temp": temp}
-    os.killpg(head.pid, signal.SIGTERM)
-    try:
-        head.wait(timeout=60)
-    except subprocess.TimeoutExpired:
-        os.killpg(head.pid, signal.SIGKILL)
-        head.wait()
-    # Anything the cluster started that outlived the head.
-    for pid in pids_matching(temp):
-        os.kill(pid, signal.SIGKILL)
-    shutil.rmtree(temp, ignore_errors=True)
-
-
-def pids_matching(text):
-    out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit() and int(entry.name) != os.getpid():
-            try:
-                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-            except OSError:
-                continue
-            if text in cmdline:
-                out.append(int(entry.name))
-    return out
+    """A one-node Ray cluster of 2 CPUs on 127.0.0.1; yields the address and the environment a
+    driver needs to reach it."""
+    with LocalCluster(num_cpus=2) as c:
+        yield {"address": c.address, "env": {**c.env, "DTPIPE_BIN": DTPIPE}, "temp": c.temp}
 
 
 def parent_of(pid):
