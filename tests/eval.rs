@@ -423,6 +423,9 @@ fn shards_merge_into_the_report_of_one_run() {
     }
     assert!(merged.get("episodes_range").is_none());
     assert_eq!(merged["workers"], 3);
+    // Batching as-ready runs the same episodes as the lockstep default.
+    eval(&d("as-ready.json"), "2", &["--batching", "as-ready"]);
+    assert_eq!(read(&d("as-ready.json"))["results"], whole["results"]);
     let steps = |r: &Value| r["throughput"]["env_steps"].as_u64().unwrap();
     assert_eq!(steps(&merged), steps(&a) + steps(&read(&d("b.json"))));
     assert_eq!(steps(&merged), steps(&whole));

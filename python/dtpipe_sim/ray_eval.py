@@ -49,6 +49,7 @@ PASSTHROUGH_FLAGS = (
     "policy_threads",
     "timeout",
     "max_retries",
+    "batching",
 )
 
 

@@ -87,10 +87,29 @@ pub struct Args {
     /// Re-runs allowed per episode after worker faults.
     #[arg(long, default_value_t = 3)]
     max_retries: usize,
-    /// Threads of one policy step: the batch of live episodes runs in that many parts at once.
-    /// The workers wait for their actions meanwhile, so their cores are free.
+    /// Threads of one policy step: its batch of episodes runs in that many parts at once.
     #[arg(long, default_value_t = 2)]
     policy_threads: usize,
+    /// When the policy is asked for actions: lockstep (one batch per round, after every
+    /// worker's step) or as-ready (for whichever episodes have an observation, while the other
+    /// workers step on). The episodes are the same under both; only wall time differs.
+    #[arg(long, value_enum, default_value_t = BatchingArg::Lockstep)]
+    batching: BatchingArg,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum BatchingArg {
+    Lockstep,
+    AsReady,
+}
+
+impl From<BatchingArg> for dtpipe_eval::Batching {
+    fn from(s: BatchingArg) -> Self {
+        match s {
+            BatchingArg::AsReady => dtpipe_eval::Batching::AsReady,
+            BatchingArg::Lockstep => dtpipe_eval::Batching::Lockstep,
+        }
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -209,6 +228,7 @@ pub fn run(args: Args) -> Result<()> {
         worker_timeout: Duration::from_secs_f64(args.timeout),
         max_retries: args.max_retries,
         policy_threads: args.policy_threads,
+        batching: args.batching.into(),
         faults: Default::default(),
     };
 

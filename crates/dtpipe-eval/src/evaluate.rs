@@ -1,9 +1,18 @@
-//! The evaluation loop: episodes on N env slots, stepped in lockstep rounds.
+//! The evaluation loop: episodes on N env slots, batched in one of two ways ([`Batching`]).
 //!
-//! Each round waits for the step replies of every slot that was stepped, takes in any resets
-//! that have finished meanwhile, and then asks the agent for the next action of every live
-//! episode at once (one batched forward pass). A reset is not waited for: a slot whose new
-//! episode is still resetting joins the next round it is ready for.
+//! - **Lockstep** (the default): each round waits for the step replies of every slot that was
+//!   stepped, then asks for every live episode's action at once (one batched forward pass per
+//!   round).
+//! - **As ready**: the agent is asked for the next actions of whichever episodes have an
+//!   observation waiting, as soon as one has, while the other slots go on stepping; the replies
+//!   that arrived together form one batch. No env waits for another env's step, but the policy
+//!   runs more often on smaller batches, beside the stepping envs: on 2 cores with a `small`
+//!   K = 20 policy that is slower than lockstep (README, Evaluation throughput).
+//!
+//! The two give the same episodes: an episode's env and its sampling are seeded from its own
+//! seed, and a policy step's numbers do not depend on which episodes share its batch, so only
+//! the batching (and the wall time) differs. A reset is never waited for: a slot whose new
+//! episode is still resetting joins the first batch after it is ready.
 //!
 //! An episode ends at its first success step or at the horizon. Its shaped reward comes from
 //! [`RewardTracker`] with the policy's reward spec, the same code that shaped the training
@@ -34,6 +43,17 @@ pub fn eval_seed(seed: u64, episode: usize) -> u64 {
     EVAL_SEED_START + (seed.wrapping_mul(1 << 32).wrapping_add(episode as u64)) % span
 }
 
+/// When the agent is asked for actions, and so which episodes share a batch; see the module
+/// doc. Both give the same episodes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Batching {
+    /// Wait for every stepped slot's reply, then act for all live episodes at once.
+    #[default]
+    Lockstep,
+    /// Act for whichever episodes have an observation waiting, while the others step.
+    AsReady,
+}
+
 /// What to run: `episodes` episodes at each target return (the same env seeds for every
 /// target, so targets are compared on the same starts).
 #[derive(Debug, Clone)]
@@ -49,6 +69,8 @@ pub struct EvalPlan {
     pub reward: RewardSpec,
     /// Re-runs allowed per episode after a worker fault.
     pub max_retries: usize,
+    /// When the agent is asked for actions (the episodes are the same under both).
+    pub batching: Batching,
 }
 
 impl EvalPlan {
@@ -213,7 +235,11 @@ pub fn evaluate(
             let stepping = books.count(|s| matches!(s, SlotState::Stepping(_)));
             let ready = books.count(|s| matches!(s, SlotState::Ready(..)));
             let resetting = books.count(|s| matches!(s, SlotState::Resetting(_)));
-            if stepping == 0 && (ready > 0 || resetting == 0) {
+            let act_now = match plan.batching {
+                Batching::AsReady => ready > 0,
+                Batching::Lockstep => stepping == 0 && ready > 0,
+            };
+            if act_now || (stepping == 0 && resetting == 0) {
                 break;
             }
             if stop.load(Ordering::Relaxed) {

@@ -33,7 +33,7 @@ use dtpipe_runtime::{ActionSelection, Policy, PolicyMeta, PolicyOptions};
 use serde_json::Value;
 
 pub use agent::{Agent, EpisodeStart, ObsLayout, PolicyAgent, ScriptedAgent};
-pub use evaluate::{EpisodeRow, EvalPlan, Outcome, Progress, eval_seed, evaluate};
+pub use evaluate::{Batching, EpisodeRow, EvalPlan, Outcome, Progress, eval_seed, evaluate};
 #[cfg(feature = "fault-injection")]
 pub use fleet::{FaultKind, InjectedFault};
 pub use fleet::{FaultPlan, Fleet, FleetConfig};
@@ -72,9 +72,11 @@ pub struct EvalOptions {
     pub task: Option<Task>,
     pub worker_timeout: Duration,
     pub max_retries: usize,
-    /// Threads of one policy step. The lockstep loop runs the policy while every worker waits
-    /// for its action, so the cores the workers use are free then.
+    /// Threads of one policy step.
     pub policy_threads: usize,
+    /// When the policy is asked for actions (in lockstep rounds, or as ready); the episodes are
+    /// the same under both.
+    pub batching: Batching,
     /// Faults to inject (tests of the recovery path; none without the `fault-injection`
     /// feature).
     pub faults: FaultPlan,
@@ -228,6 +230,7 @@ pub fn run(
                 seed: opts.seed,
                 reward,
                 max_retries: opts.max_retries,
+                batching: opts.batching,
             };
             let mut agent = PolicyAgent::new(&policy, layout, *selection, opts.workers);
             let outcome = evaluate(&fleet, &mut agent, &plan, stop, progress)?;
@@ -272,6 +275,7 @@ pub fn run(
                 seed: opts.seed,
                 reward: RewardSpec::default(),
                 max_retries: opts.max_retries,
+                batching: opts.batching,
             };
             let outcome = evaluate(&fleet, &mut agent, &plan, stop, progress)?;
             let ctx = ReportContext {

@@ -1,6 +1,7 @@
-//! The lockstep loop's plumbing against real robosuite workers (needs the set-up's venv): with
-//! several slots stepping at once, each slot's action must reach that slot's env. A random
-//! agent's commanded position deltas are compared with how the end effector then moved.
+//! The evaluation loop's plumbing against real robosuite workers (needs the set-up's venv): with
+//! several slots stepping at once, each slot's action must reach that slot's env (a random
+//! agent's commanded position deltas are compared with how the end effector then moved), and
+//! as-ready batching runs the same episodes as lockstep rounds, batched differently.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -10,7 +11,7 @@ use std::time::Duration;
 use anyhow::Result;
 use dtpipe_core::RewardSpec;
 use dtpipe_envs::{EnvSetup, Info, Obs, WorkerConfig};
-use dtpipe_eval::{Agent, EpisodeStart, EvalPlan, Fleet, FleetConfig, evaluate};
+use dtpipe_eval::{Agent, Batching, EpisodeStart, EvalPlan, Fleet, FleetConfig, evaluate};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -91,6 +92,7 @@ fn each_slot_steps_its_own_env_with_its_own_actions() {
         seed: 1,
         reward: RewardSpec::default(),
         max_retries: 0,
+        batching: Batching::Lockstep,
     };
     let mut agent = RandomAgent::default();
     let stop = AtomicBool::new(false);
@@ -121,5 +123,113 @@ fn each_slot_steps_its_own_env_with_its_own_actions() {
     assert!(
         share > 0.8,
         "eef moved with the action in {agree}/{total} cases"
+    );
+}
+
+/// One seeded decision: the eef position's bits before the action, and the action.
+type SeededDecision = ([u64; 3], Vec<f64>);
+
+/// Actions that depend only on the episode's seed, its step and what it observes: an agent
+/// whose episodes are the same under any batching, so the two batchings' traces must be equal.
+#[derive(Default)]
+struct SeededAgent {
+    slot_run: HashMap<usize, (usize, u64, usize)>,
+    /// job → (eef position bits, action) per step.
+    trace: HashMap<usize, Vec<SeededDecision>>,
+    batch_sizes: Vec<usize>,
+}
+
+impl Agent for SeededAgent {
+    fn begin(&mut self, slot: usize, start: EpisodeStart, _obs: &Obs, _info: &Info) -> Result<()> {
+        self.slot_run.insert(slot, (start.job, start.seed, 0));
+        self.trace.insert(start.job, Vec::new());
+        Ok(())
+    }
+
+    fn act(&mut self, slots: &[usize], obs: &[&Obs]) -> Result<Vec<Vec<f64>>> {
+        self.batch_sizes.push(slots.len());
+        let mut out = Vec::new();
+        for (slot, o) in slots.iter().zip(obs) {
+            let (job, seed, step) = self.slot_run[slot];
+            let mut rng =
+                ChaCha8Rng::seed_from_u64(seed.wrapping_mul(1000).wrapping_add(step as u64));
+            let p = eef(o);
+            let mut a: Vec<f64> = (0..7).map(|_| rng.random_range(-1.0..1.0)).collect();
+            a[3..6].fill(0.0);
+            a[2] = (a[2] + 4.0 * (1.0 - p[2])).clamp(-1.0, 1.0); // reacts to what it sees
+            self.trace
+                .get_mut(&job)
+                .unwrap()
+                .push((p.map(f64::to_bits), a.clone()));
+            self.slot_run.insert(*slot, (job, seed, step + 1));
+            out.push(a);
+        }
+        Ok(out)
+    }
+
+    fn observe(&mut self, _slot: usize, _reward: f32) -> Result<()> {
+        Ok(())
+    }
+
+    fn rtg(&self, _slot: usize) -> Option<f32> {
+        None
+    }
+}
+
+#[test]
+fn as_ready_batching_runs_the_episodes_of_lockstep_rounds() {
+    let mut worker = WorkerConfig::new(venv_python());
+    worker.timeout = Duration::from_secs(60);
+    let fleet = Fleet::start(FleetConfig {
+        workers: 3,
+        worker,
+        setup: EnvSetup::Task("lift".into()),
+        faults: Default::default(),
+    })
+    .unwrap_or_else(|e| panic!("{e:#}"));
+    let run = |batching| {
+        let plan = EvalPlan {
+            targets: vec![("none".into(), f32::NAN)],
+            episodes: 5,
+            shard: None,
+            horizon: 25,
+            seed: 3,
+            reward: RewardSpec::default(),
+            max_retries: 0,
+            batching,
+        };
+        let mut agent = SeededAgent::default();
+        let stop = AtomicBool::new(false);
+        let outcome = evaluate(&fleet, &mut agent, &plan, &stop, &mut |_| {})
+            .unwrap_or_else(|e| panic!("{e:#}"));
+        assert!(outcome.complete);
+        assert_eq!(outcome.env_steps, 5 * 25);
+        (agent.trace, agent.batch_sizes, outcome.rows)
+    };
+    let (lockstep, lockstep_batches, lockstep_rows) = run(Batching::Lockstep);
+    let (as_ready, as_ready_batches, as_ready_rows) = run(Batching::AsReady);
+    assert_eq!(lockstep.len(), 5);
+    for job in 0..5 {
+        assert_eq!(lockstep[&job].len(), 25);
+        assert_eq!(
+            as_ready[&job], lockstep[&job],
+            "episode {job} differs between the batchings"
+        );
+    }
+    assert_eq!(as_ready_rows, lockstep_rows);
+    // The two did batch differently: lockstep rounds hold every live episode; as-ready
+    // acts for whichever replies came in, mostly one at a time.
+    let mean = |b: &[usize]| b.iter().sum::<usize>() as f64 / b.len() as f64;
+    eprintln!(
+        "mean batch: lockstep {:.2} ({} calls), as-ready {:.2} ({} calls)",
+        mean(&lockstep_batches),
+        lockstep_batches.len(),
+        mean(&as_ready_batches),
+        as_ready_batches.len()
+    );
+    assert!(lockstep_batches.contains(&3), "{lockstep_batches:?}");
+    assert!(
+        mean(&as_ready_batches) < mean(&lockstep_batches),
+        "as-ready {as_ready_batches:?} vs lockstep {lockstep_batches:?}"
     );
 }

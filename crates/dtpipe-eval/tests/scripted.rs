@@ -35,6 +35,7 @@ fn options(episodes: usize, faults: Vec<InjectedFault>) -> EvalOptions {
         worker_timeout: Duration::from_secs(8),
         max_retries: 2,
         policy_threads: 1,
+        batching: Default::default(),
         faults: FaultPlan::new(faults),
     }
 }
