@@ -1,6 +1,6 @@
 //! The runtime on policies with random weights: the context at episode start and after K steps,
 //! RTG bookkeeping and target strategies, seeded sampling, the batch API against single
-//! episodes, fixed-shape plans and threads against the symbolic plan, and clear errors for bad
+//! episodes (bit for bit, padded windows and threads included), fixed-shape plans and threads against the symbolic plan, and clear errors for bad
 //! files and bad observations.
 
 mod common;
@@ -467,4 +467,49 @@ fn fixed_shape_plans_stop_at_the_cap_and_zero_threads_are_refused() {
     .unwrap_err()
     .to_string();
     assert!(e.contains("at least one thread"), "{e}");
+}
+
+/// Evaluation reproducibility rests on this: an episode's action is bit for bit the same whether
+/// it is stepped alone or in a batch with other episodes (of any length, so its window is
+/// padded), on one thread or cut into parts on several. Which episodes share a batch depends on
+/// when env resets finish, so anything less would make a re-run differ.
+#[test]
+fn a_batch_steps_each_episode_bit_for_bit_as_alone() {
+    let bytes = common::bytes("gmm", 4);
+    for threads in [1, 2] {
+        let p = Policy::from_bytes_with(
+            &bytes,
+            PolicyOptions {
+                threads,
+                fixed_plans: true,
+            },
+        )
+        .unwrap();
+        let prepare = |seed: u64, steps: usize| -> EpisodeContext {
+            let mut ep = p.episode(sample(seed)).unwrap();
+            for t in 0..steps {
+                p.act(&mut ep, &obs(t + seed as usize)).unwrap();
+                ep.observe_reward(2.0).unwrap();
+            }
+            ep
+        };
+        // Episodes 0, 1, 3 and 7 steps in: windows of 1 to 4 tokens, padded in the batch.
+        let mut batch = vec![prepare(0, 0), prepare(1, 1), prepare(2, 3), prepare(3, 7)];
+        let mut alone = batch.clone();
+        for step in 0..4 {
+            let observations: Vec<Vec<f32>> = (0..4).map(|i| obs(10 * i + step)).collect();
+            let refs: Vec<&[f32]> = observations.iter().map(Vec::as_slice).collect();
+            let together = p.act_batch(&mut batch, &refs).unwrap();
+            for (i, ep) in alone.iter_mut().enumerate() {
+                let single = p.act(ep, &observations[i]).unwrap();
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(
+                    bits(&single),
+                    bits(&together[i]),
+                    "{threads} threads, step {step}, episode {i}: {single:?} vs {:?}",
+                    together[i]
+                );
+            }
+        }
+    }
 }
