@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # Benchmark of `dtpipe eval` (release build): env steps/s with 1, 2, 4 and 8 env workers, under
-# both batchings (as-ready and lockstep, alternating: each pair runs twice, in swapped order), and a
-# small DT policy (K = 20, 2 training steps: the weights do not matter for speed, and a policy
-# that never succeeds runs every episode to the horizon, so each row steps the same number of
-# times), the policy's ms per batched step and its share of wall time; then the same number of
-# steps of the same env in one plain Python process (python/bench/env_steps.py).
+# both batchings (as-ready and lockstep, alternating: each pair runs twice, in swapped order), and
+# a small DT policy (K = $CONTEXT, default 20; 2 training steps: the weights do not matter for
+# speed, and a policy that never succeeds runs every episode to the horizon, so each row steps the
+# same number of times), the policy's ms per batched step and its share of wall time; then the
+# same number of steps of the same env in one plain Python process (python/bench/env_steps.py).
 # Prints a Markdown table. Usage: scripts/bench_eval.sh [WORK_DIR]
 #   (EPISODES=N per row, default 16; HORIZON=N, default 100; WORKERS="1 2 4 8"; TASK=lift;
-#    BATCHING="as-ready lockstep"; DTPIPE_BIN=PATH to time another build instead of building release)
+#    BATCHING="as-ready lockstep"; CONTEXT=K, default 20; DTPIPE_BIN=PATH to time another build
+#    instead of building release)
 set -euo pipefail
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$repo"
@@ -17,6 +18,8 @@ horizon=${HORIZON:-100}
 workers=${WORKERS:-"1 2 4 8"}
 task=${TASK:-lift}
 batchings=${BATCHING:-"as-ready lockstep"}
+k=${CONTEXT:-20}
+policy=$work/policy-k$k.onnx
 mkdir -p "$work"
 export DTPIPE_LOG=warn
 load=$(cut -d' ' -f1-3 /proc/loadavg)
@@ -30,14 +33,14 @@ else
 fi
 py=.venv/bin/python
 
-if [ ! -f "$work/policy.onnx" ]; then
+if [ ! -f "$policy" ]; then
   "$dtpipe" collect --task "$task" --tier ph --episodes 4 --output "$work/ph.hdf5" --overwrite >&2
   "$dtpipe" collect --task "$task" --tier mg --episodes 4 --output "$work/mg.hdf5" --overwrite >&2
   "$dtpipe" preprocess --input ph="$work/ph.hdf5" --input mg="$work/mg.hdf5" \
-    --output "$work/data" --context 20 --overwrite >&2
-  "$dtpipe" train --data "$work/data" --out "$work/run" --preset small --context 20 --steps 2 \
-    --batch 16 --warmup-steps 1 --eval-every 2 --overwrite >&2
-  "$dtpipe" export-onnx --run "$work/run" --output "$work/policy.onnx" >&2
+    --output "$work/data-k$k" --context "$k" --overwrite >&2
+  "$dtpipe" train --data "$work/data-k$k" --out "$work/run-k$k" --preset small --context "$k" \
+    --steps 2 --batch 16 --warmup-steps 1 --eval-every 2 --overwrite >&2
+  "$dtpipe" export-onnx --run "$work/run-k$k" --output "$policy" >&2
 fi
 
 steps=$((episodes * horizon))
@@ -48,7 +51,7 @@ for w in $workers; do
     order=$batchings
     [ "$round" = 2 ] && order=$(echo "$batchings" | tr ' ' '\n' | tac | tr '\n' ' ')
     for sched in $order; do
-      "$dtpipe" eval --policy "$work/policy.onnx" --task "$task" --episodes "$episodes" \
+      "$dtpipe" eval --policy "$policy" --task "$task" --episodes "$episodes" \
         --horizon "$horizon" --workers "$w" --target-rtg 10000 --batching "$sched" \
         --report "$work/eval-w$w-$sched.json" --overwrite >/dev/null
       "$py" - "$work/eval-w$w-$sched.json" "$sched" "$round" <<'PY'
@@ -70,4 +73,4 @@ r = json.load(open(sys.argv[1]))
 print(f"| plain Python, 1 process | - | - | {r['steps']} | {r['wall_s']:.1f} | {r['steps_per_s']:.0f} | - | - | - |")
 PY
 echo
-echo "machine: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores, load average before the run: $load; binary $dtpipe"
+echo "policy: small, K = $k; machine: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores, load average before the run: $load; binary $dtpipe"
