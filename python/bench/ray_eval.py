@@ -22,7 +22,6 @@ measurements here (one node) cannot show; it is stated as a projection.
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -36,13 +35,7 @@ sys.path.insert(0, str(REPO / "python" / "tests"))
 
 from dtpipe_cli import DTPIPE, lift_policy  # noqa: E402
 from dtpipe_sim.ray_eval import EvalSpec, LocalCluster, shard_ranges  # noqa: E402
-
-
-def cpu_name():
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown CPU"
+from machine import cpu_name  # noqa: E402
 
 
 def protocol_episodes(toml_path):

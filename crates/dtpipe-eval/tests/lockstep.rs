@@ -25,6 +25,33 @@ fn venv_python() -> PathBuf {
     path
 }
 
+/// `workers` robosuite Lift workers.
+fn lift_fleet(workers: usize) -> Fleet {
+    let mut worker = WorkerConfig::new(venv_python());
+    worker.timeout = Duration::from_secs(60);
+    Fleet::start(FleetConfig {
+        workers,
+        worker,
+        setup: EnvSetup::Task("lift".into()),
+        faults: Default::default(),
+    })
+    .unwrap_or_else(|e| panic!("{e:#}"))
+}
+
+/// `episodes` episodes of `horizon` steps without a target return, no re-runs.
+fn plan(episodes: usize, horizon: usize, seed: u64, batching: Batching) -> EvalPlan {
+    EvalPlan {
+        targets: vec![("none".into(), f32::NAN)],
+        episodes,
+        shard: None,
+        horizon,
+        seed,
+        reward: RewardSpec::default(),
+        max_retries: 0,
+        batching,
+    }
+}
+
 /// One decision: the eef position before the action, and the action.
 type Decision = ([f64; 3], Vec<f64>);
 
@@ -75,25 +102,8 @@ impl Agent for RandomAgent {
 
 #[test]
 fn each_slot_steps_its_own_env_with_its_own_actions() {
-    let mut worker = WorkerConfig::new(venv_python());
-    worker.timeout = Duration::from_secs(60);
-    let fleet = Fleet::start(FleetConfig {
-        workers: 3,
-        worker,
-        setup: EnvSetup::Task("lift".into()),
-        faults: Default::default(),
-    })
-    .unwrap_or_else(|e| panic!("{e:#}"));
-    let plan = EvalPlan {
-        targets: vec![("none".into(), f32::NAN)],
-        episodes: 5,
-        shard: None,
-        horizon: 30,
-        seed: 1,
-        reward: RewardSpec::default(),
-        max_retries: 0,
-        batching: Batching::Lockstep,
-    };
+    let fleet = lift_fleet(3);
+    let plan = plan(5, 30, 1, Batching::Lockstep);
     let mut agent = RandomAgent::default();
     let stop = AtomicBool::new(false);
     let outcome =
@@ -178,26 +188,9 @@ impl Agent for SeededAgent {
 
 #[test]
 fn as_ready_batching_runs_the_episodes_of_lockstep_rounds() {
-    let mut worker = WorkerConfig::new(venv_python());
-    worker.timeout = Duration::from_secs(60);
-    let fleet = Fleet::start(FleetConfig {
-        workers: 3,
-        worker,
-        setup: EnvSetup::Task("lift".into()),
-        faults: Default::default(),
-    })
-    .unwrap_or_else(|e| panic!("{e:#}"));
+    let fleet = lift_fleet(3);
     let run = |batching| {
-        let plan = EvalPlan {
-            targets: vec![("none".into(), f32::NAN)],
-            episodes: 5,
-            shard: None,
-            horizon: 25,
-            seed: 3,
-            reward: RewardSpec::default(),
-            max_retries: 0,
-            batching,
-        };
+        let plan = plan(5, 25, 3, batching);
         let mut agent = SeededAgent::default();
         let stop = AtomicBool::new(false);
         let outcome = evaluate(&fleet, &mut agent, &plan, &stop, &mut |_| {})

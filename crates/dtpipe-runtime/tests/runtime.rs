@@ -45,6 +45,16 @@ fn policy(head: &str, k: usize) -> Policy {
     Policy::from_bytes(&common::bytes(head, k)).expect("policy loads")
 }
 
+/// A sampling episode `steps` steps in (observations `obs(t + seed)`, reward 2 each step).
+fn prepared(p: &Policy, seed: u64, steps: usize) -> EpisodeContext {
+    let mut ep = p.episode(sample(seed)).unwrap();
+    for t in 0..steps {
+        p.act(&mut ep, &obs(t + seed as usize)).unwrap();
+        ep.observe_reward(2.0).unwrap();
+    }
+    ep
+}
+
 fn sample(seed: u64) -> EpisodeOptions {
     EpisodeOptions {
         seed,
@@ -186,14 +196,7 @@ fn seeded_sampling_is_reproducible_and_the_mode_ignores_the_seed() {
 fn a_batch_step_equals_stepping_each_episode_alone() {
     let p = policy("gmm", 4);
     // Episodes at different points (0, 2 and 6 steps in), so the batch pads their windows.
-    let prepare = |seed: u64, steps: usize| -> EpisodeContext {
-        let mut ep = p.episode(sample(seed)).unwrap();
-        for t in 0..steps {
-            p.act(&mut ep, &obs(t + seed as usize)).unwrap();
-            ep.observe_reward(2.0).unwrap();
-        }
-        ep
-    };
+    let prepare = |seed, steps| prepared(&p, seed, steps);
     let mut batch = vec![prepare(0, 0), prepare(1, 2), prepare(2, 6)];
     let mut alone = batch.clone();
     for step in 0..3 {
@@ -485,14 +488,7 @@ fn a_batch_steps_each_episode_bit_for_bit_as_alone() {
             },
         )
         .unwrap();
-        let prepare = |seed: u64, steps: usize| -> EpisodeContext {
-            let mut ep = p.episode(sample(seed)).unwrap();
-            for t in 0..steps {
-                p.act(&mut ep, &obs(t + seed as usize)).unwrap();
-                ep.observe_reward(2.0).unwrap();
-            }
-            ep
-        };
+        let prepare = |seed, steps| prepared(&p, seed, steps);
         // Episodes 0, 1, 3 and 7 steps in: windows of 1 to 4 tokens, padded in the batch.
         let mut batch = vec![prepare(0, 0), prepare(1, 1), prepare(2, 3), prepare(3, 7)];
         let mut alone = batch.clone();
