@@ -54,6 +54,32 @@ impl HeadKind {
     pub fn output_names(self) -> Vec<&'static str> {
         self.outputs(1, 1).into_iter().map(|(n, _)| n).collect()
     }
+
+    /// The graph's act outputs (policy format 3 on), in order: the same parameters at each
+    /// window's last valid position only, each name (`<output>_last`) and its dims after
+    /// `[batch]`. A runtime that needs only the next action runs these, which spares the last
+    /// block's queries, feed-forward and the head at every other position.
+    pub fn last_outputs(self, modes: usize, action_dim: usize) -> Vec<(&'static str, Vec<usize>)> {
+        let (m, a) = (modes, action_dim);
+        match self {
+            HeadKind::Gmm => vec![
+                ("means_last", vec![m, a]),
+                ("log_stds_last", vec![m, a]),
+                ("logits_last", vec![m]),
+            ],
+            HeadKind::Gaussian => vec![("mean_last", vec![a]), ("log_std_last", vec![a])],
+            HeadKind::Deterministic => vec![("action_last", vec![a])],
+        }
+    }
+
+    /// The act output names only, in the order of [`Self::output_names`] (each is its
+    /// per-position output's name with `_last`).
+    pub fn last_output_names(self) -> Vec<&'static str> {
+        self.last_outputs(1, 1)
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect()
+    }
 }
 
 /// Which policy family is trained; the baselines share the DT's code path and differ only in

@@ -32,7 +32,9 @@ pub use config::{
 };
 pub use episode::Episode;
 pub use error::ContractError;
-pub use policy::{INPUTS, POLICY_FORMAT, POLICY_FORMAT_VERSION, PolicyMeta, PolicySchedule};
+pub use policy::{
+    INPUTS, POLICY_FORMAT, POLICY_FORMAT_OLDEST, POLICY_FORMAT_VERSION, PolicyMeta, PolicySchedule,
+};
 pub use reward::{
     BonusMode, RewardKind, RewardSpec, RewardTracker, ShapedEpisode, SuccessSignal, return_to_go,
 };

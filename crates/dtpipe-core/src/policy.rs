@@ -14,7 +14,11 @@ use crate::token::PrevActionRule;
 
 pub const POLICY_FORMAT: &str = "dtpipe-policy";
 /// 2: `dtpipe.prev_action` (the token rule the runtime follows); the reward and schedule typed.
-pub const POLICY_FORMAT_VERSION: u32 = 2;
+/// 3: the graph also has act outputs ([`HeadKind::last_outputs`]), the head at each window's
+/// last valid position only.
+pub const POLICY_FORMAT_VERSION: u32 = 3;
+/// The oldest format version still read: a version 2 file runs the same, without act outputs.
+pub const POLICY_FORMAT_OLDEST: u32 = 2;
 /// Every metadata key starts with this.
 pub const PROP_PREFIX: &str = "dtpipe.";
 /// The graph's inputs, in order: `obs [batch, seq, S]`, `prev_action [batch, seq, A]`,
@@ -162,10 +166,11 @@ impl PolicyMeta {
         }
         let format_version: u32 = p.parse("format_version")?;
         ensure!(
-            format_version == POLICY_FORMAT_VERSION,
+            (POLICY_FORMAT_OLDEST..=POLICY_FORMAT_VERSION).contains(&format_version),
             "policy format version {format_version} is not supported (this dtpipe reads \
-             {POLICY_FORMAT_VERSION}); export it again with `dtpipe export-onnx` (a run trained \
-             before run format 2 must be retrained first: its windows followed another token rule)"
+             {POLICY_FORMAT_OLDEST} to {POLICY_FORMAT_VERSION}); export it again with `dtpipe \
+             export-onnx` (a run trained before run format 2 must be retrained first: its windows \
+             followed another token rule)"
         );
         let meta = Self {
             format_version,
@@ -223,9 +228,24 @@ impl PolicyMeta {
             .unwrap_or_else(|| format!("obs[{i}]"))
     }
 
-    /// The graph's outputs: names and dims after `[batch, seq]`.
+    /// The graph's per-position outputs: names and dims after `[batch, seq]`.
     pub fn outputs(&self) -> Vec<(&'static str, Vec<usize>)> {
         self.head.outputs(self.modes, self.action_dim)
+    }
+
+    /// Whether the graph has act outputs (format 3 on).
+    pub fn has_last_outputs(&self) -> bool {
+        self.format_version >= 3
+    }
+
+    /// The graph's act outputs after its per-position ones: names and dims after `[batch]`
+    /// (none before format 3).
+    pub fn last_outputs(&self) -> Vec<(&'static str, Vec<usize>)> {
+        if self.has_last_outputs() {
+            self.head.last_outputs(self.modes, self.action_dim)
+        } else {
+            Vec::new()
+        }
     }
 
     /// The graph's inputs.
@@ -390,5 +410,29 @@ mod tests {
         let mut props = meta.to_props();
         props.retain(|(k, _)| k != "dtpipe.prev_action");
         assert!(read(&props).contains("`dtpipe.prev_action` is missing"));
+    }
+
+    #[test]
+    fn version_2_files_read_without_act_outputs_and_newer_ones_are_refused() {
+        let meta = PolicyMeta::from_run(&run_config(), None, 17);
+        assert!(meta.has_last_outputs());
+        assert_eq!(meta.last_outputs().len(), meta.outputs().len());
+        let with_version = |version: &str| {
+            let props: Vec<(String, String)> = meta
+                .to_props()
+                .into_iter()
+                .map(|(k, v)| match k.as_str() {
+                    "dtpipe.format_version" => (k, version.to_owned()),
+                    _ => (k, v),
+                })
+                .collect();
+            PolicyMeta::from_props(props.iter().map(|(k, v)| (k.as_str(), v.as_str())))
+        };
+        let old = with_version("2").unwrap();
+        assert!(!old.has_last_outputs());
+        assert!(old.last_outputs().is_empty());
+        assert_eq!(old.outputs(), meta.outputs());
+        let e = with_version("4").unwrap_err().to_string();
+        assert!(e.contains("version 4 is not supported"), "{e}");
     }
 }

@@ -169,6 +169,7 @@ pub fn run(
                 PolicyOptions {
                     threads: opts.policy_threads,
                     fixed_plans: true,
+                    last_outputs: true,
                 },
             )?;
             let meta = policy.meta();

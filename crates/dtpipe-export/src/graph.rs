@@ -1,6 +1,10 @@
 //! The Decision Transformer as an ONNX graph, computing the trainer's eval-mode forward pass
 //! (`crates/dtpipe-train/src/model/`): normalization → embedding (+ position) → causal pre-norm
 //! blocks → final LayerNorm → head. Dropout is the identity at inference and does not appear.
+//! The head's parameters come out at every position and, as the act outputs, at each window's
+//! last valid position only: the last block runs once more with that position's query alone,
+//! on the same keys and values, so a runtime asking for the act outputs alone skips the rest of
+//! the last block's and the head's work.
 //!
 //! Choices made for the runtimes that load it: linear layers are `MatMul` by a pre-transposed
 //! weight plus `Add` (no `Gemm`, which wants rank 2); attention is written out with masked
@@ -97,6 +101,31 @@ impl Net<'_> {
         pre: Option<&Affine>,
         scale: f64,
     ) -> Result<String> {
+        self.linear_folded_as(x, module, name, name, d_in, d_out_full, rows, pre, scale)
+    }
+
+    /// [`Self::linear_folded`] with the weights stored as `weights` (and reused when a pass
+    /// over the same layer already stored them) and the nodes named `name`.
+    #[allow(clippy::too_many_arguments)]
+    fn linear_folded_as(
+        &mut self,
+        x: &str,
+        module: &str,
+        weights: &str,
+        name: &str,
+        d_in: usize,
+        d_out_full: usize,
+        rows: std::ops::Range<usize>,
+        pre: Option<&Affine>,
+        scale: f64,
+    ) -> Result<String> {
+        let (wt_name, bt_name) = (format!("{weights}.weight_t"), format!("{weights}.bias"));
+        if self.b.has_initializer(&wt_name) {
+            let mm = self
+                .b
+                .op("MatMul", &format!("{name}.matmul"), &[x, &wt_name], vec![]);
+            return Ok(self.b.op("Add", name, &[&mm, &bt_name], vec![]));
+        }
         let w = self
             .ckpt
             .get(&format!("{module}.weight"), &[d_out_full, d_in])?;
@@ -117,25 +146,12 @@ impl Net<'_> {
             }
             bt[o] = (b * scale) as f32;
         }
-        let wt = self.b.f32(&format!("{name}.weight_t"), &[d_in, out], &wt);
-        let bt = self.b.f32(&format!("{name}.bias"), &[out], &bt);
+        let wt = self.b.f32(&wt_name, &[d_in, out], &wt);
+        let bt = self.b.f32(&bt_name, &[out], &bt);
         let mm = self
             .b
             .op("MatMul", &format!("{name}.matmul"), &[x, &wt], vec![]);
         Ok(self.b.op("Add", name, &[&mm, &bt], vec![]))
-    }
-
-    /// Rows `rows` of the head's linear layer on the final LayerNorm's normalized output.
-    fn head_rows(
-        &mut self,
-        h: &str,
-        ln: &Affine,
-        name: &str,
-        d: usize,
-        head_out: usize,
-        rows: std::ops::Range<usize>,
-    ) -> Result<String> {
-        self.linear_folded(h, "head.linear", name, d, head_out, rows, Some(ln), 1.0)
     }
 
     fn linear(&mut self, x: &str, module: &str, d_in: usize, d_out: usize) -> Result<String> {
@@ -171,18 +187,32 @@ impl Net<'_> {
     /// LayerNorm's normalization `(x − mean) / √(var + ε)` with unit scale and no bias; the
     /// module's γ and β are returned, for the linear layer that reads it to fold in.
     fn layer_norm(&mut self, x: &str, module: &str, d: usize) -> Result<(String, Affine)> {
+        self.layer_norm_as(x, module, module, d)
+    }
+
+    /// [`Self::layer_norm`] with its node named `node` (a second pass over the same module).
+    fn layer_norm_as(
+        &mut self,
+        x: &str,
+        module: &str,
+        node: &str,
+        d: usize,
+    ) -> Result<(String, Affine)> {
         let gamma = self
             .ckpt
             .get(&format!("{module}.weight"), &[d])?
             .data
             .clone();
         let beta = self.ckpt.get(&format!("{module}.bias"), &[d])?.data.clone();
-        let ones = self
-            .b
-            .f32(&format!("{module}.unit_scale"), &[d], &vec![1.0; d]);
+        let unit = format!("{module}.unit_scale");
+        let ones = if self.b.has_initializer(&unit) {
+            unit
+        } else {
+            self.b.f32(&unit, &[d], &vec![1.0; d])
+        };
         let y = self.b.op(
             "LayerNormalization",
-            module,
+            node,
             &[x, &ones],
             vec![attr_int("axis", -1), attr_float("epsilon", LAYER_NORM_EPS)],
         );
@@ -206,34 +236,135 @@ impl Net<'_> {
         self.b.op("Add", name, &[&s, &lo], vec![])
     }
 
+    /// The head's parameters from the final LayerNorm's plain output `h` (its γ, β in `ln`),
+    /// each from its rows of the head's linear layer. Per position, `h` is `[B, L, d]` and the
+    /// outputs `[B, L, …]` are named as [`Head::outputs`]; with `last`, `h` is `[B, 1, d]` (each
+    /// window's last valid position) and the outputs `[B, …]` are named as
+    /// [`Head::last_outputs`], from the same weights.
+    fn head(&mut self, h: &str, ln: &Affine, c: &RunConfig, last: bool) -> Result<()> {
+        let m = &c.model;
+        let (d, a, mm) = (m.d_model, m.action_dim, m.modes);
+        let head = c.head();
+        let head_out = match head {
+            Head::Gmm => mm * (2 * a + 1),
+            Head::Gaussian => 2 * a,
+            Head::Deterministic => a,
+        };
+        let (lo, hi) = (m.log_std_min, m.log_std_max);
+        // Per position an output keeps [B, L]; at the last position [B, 1] becomes [B].
+        let lead: &[i64] = if last { &[0] } else { &[0, 0] };
+        let shape = |tail: &[usize]| -> Vec<i64> {
+            lead.iter()
+                .copied()
+                .chain(tail.iter().map(|&n| n as i64))
+                .collect()
+        };
+        let node = |name: &str| {
+            if last {
+                format!("{name}_last")
+            } else {
+                name.to_owned()
+            }
+        };
+        // Rows `rows` of the head's linear layer, stored as `weights`.
+        let rows = |net: &mut Self, weights: &str, rows: std::ops::Range<usize>| {
+            net.linear_folded_as(
+                h,
+                "head.linear",
+                weights,
+                &node(weights),
+                d,
+                head_out,
+                rows,
+                Some(ln),
+                1.0,
+            )
+        };
+        match head {
+            Head::Gmm => {
+                let ma = mm * a;
+                let means = rows(self, "head.means_flat", 0..ma)?;
+                self.reshape(&means, &node("means"), &shape(&[mm, a]));
+                let raw = rows(self, "head.log_stds_raw", ma..2 * ma)?;
+                let bounded = self.bound_log_std(&raw, &node("head.log_stds_flat"), lo, hi);
+                self.reshape(&bounded, &node("log_stds"), &shape(&[mm, a]));
+                let logits = rows(self, "head.logits", 2 * ma..2 * ma + mm)?;
+                self.reshape(&logits, &node("logits"), &shape(&[mm]));
+            }
+            Head::Gaussian => {
+                let mean = rows(self, "head.mean", 0..a)?;
+                let raw = rows(self, "head.log_std_raw", a..2 * a)?;
+                let bounded = self.bound_log_std(&raw, &node("head.log_std"), lo, hi);
+                self.reshape(&mean, &node("mean"), &shape(&[a]));
+                self.reshape(&bounded, &node("log_std"), &shape(&[a]));
+            }
+            Head::Deterministic => {
+                let pre = rows(self, "head.action_pre", 0..a)?;
+                let action = self.b.op("Tanh", &node("head.action"), &[&pre], vec![]);
+                self.reshape(&action, &node("action"), &shape(&[a]));
+            }
+        }
+        Ok(())
+    }
+
     fn reshape(&mut self, x: &str, name: &str, shape: &[i64]) -> String {
         let s = self.b.i64(&format!("{name}.shape"), &[shape.len()], shape);
         self.b.op("Reshape", name, &[x, &s], vec![])
     }
 
-    /// One pre-norm block. `mask` holds the attention bias (`[B, 1, L, L]`) and, once block 0
-    /// has expanded it, the same bias at the scores' full shape `[B, H, L, L]`.
-    fn block(&mut self, h: &str, mask: &mut Mask, i: usize, c: &RunConfig) -> Result<String> {
-        let m = &c.model;
-        let (d, heads) = (m.d_model, m.heads);
-        let hd = d / heads;
+    /// One pre-norm block over every position: `h + Attn(LN(h))`, then `h + FF(LN(h))`. Also
+    /// returns the block's keys and values, which a last-position pass of the same block
+    /// ([`Self::block_last`]) reads rather than computing again.
+    fn block(
+        &mut self,
+        h: &str,
+        mask: &mut Mask,
+        i: usize,
+        c: &RunConfig,
+    ) -> Result<(String, KeysValues)> {
         let p = format!("blocks.{i}");
-        let (a, ln) = self.layer_norm(h, &format!("{p}.ln_attention"), d)?;
+        let kv = self.keys_values(h, &p, c)?;
+        let y = self.attention(&kv.normed, &kv, mask, Queries::All, &p, &p, c)?;
+        let out = self.residual_and_feed_forward(h, &y, &p, &p, c)?;
+        Ok((out, kv))
+    }
+
+    /// The same block at each window's last valid position only (`[B, 1, d]`): its query, the
+    /// attention over the per-position pass's keys and values, the feed-forward. `select` is
+    /// the one-hot `[B, 1, L]` of that position, so `select · x` picks its row exactly.
+    fn block_last(
+        &mut self,
+        h: &str,
+        kv: &KeysValues,
+        select: &str,
+        mask: &mut Mask,
+        i: usize,
+        c: &RunConfig,
+    ) -> Result<String> {
+        let p = format!("blocks.{i}");
+        let node = format!("{p}.last");
+        let normed = self.b.op(
+            "MatMul",
+            &format!("{node}.ln_attention"),
+            &[select, &kv.normed],
+            vec![],
+        );
+        let h = self
+            .b
+            .op("MatMul", &format!("{node}.input"), &[select, h], vec![]);
+        let y = self.attention(&normed, kv, mask, Queries::Last, &p, &node, c)?;
+        self.residual_and_feed_forward(&h, &y, &p, &node, c)
+    }
+
+    /// The block's attention LayerNorm and its keys and values, split into heads: kᵀ
+    /// `[B, H, hd, L]`, v `[B, H, L, hd]`.
+    fn keys_values(&mut self, h: &str, p: &str, c: &RunConfig) -> Result<KeysValues> {
+        let (d, heads) = (c.model.d_model, c.model.heads);
+        let hd = d / heads;
+        let (normed, ln) = self.layer_norm(h, &format!("{p}.ln_attention"), d)?;
         let qkv = format!("{p}.attention.qkv");
-        // q carries the 1/√hd of the scores.
-        let scale = 1.0 / (hd as f64).sqrt();
-        let q = self.linear_folded(
-            &a,
-            &qkv,
-            &format!("{p}.attention.q"),
-            d,
-            3 * d,
-            0..d,
-            Some(&ln),
-            scale,
-        )?;
         let k = self.linear_folded(
-            &a,
+            &normed,
             &qkv,
             &format!("{p}.attention.k"),
             d,
@@ -243,7 +374,7 @@ impl Net<'_> {
             1.0,
         )?;
         let v = self.linear_folded(
-            &a,
+            &normed,
             &qkv,
             &format!("{p}.attention.v"),
             d,
@@ -253,16 +384,8 @@ impl Net<'_> {
             1.0,
         )?;
         let split = [0, 0, heads as i64, hd as i64];
-        let q = self.reshape(&q, &format!("{p}.attention.q_heads"), &split);
         let k = self.reshape(&k, &format!("{p}.attention.k_heads"), &split);
         let v = self.reshape(&v, &format!("{p}.attention.v_heads"), &split);
-        // q, v: [B, H, L, hd]; kᵀ: [B, H, hd, L].
-        let q = self.b.op(
-            "Transpose",
-            &format!("{p}.attention.q_t"),
-            &[&q],
-            vec![attr_ints("perm", &[0, 2, 1, 3])],
-        );
         let kt = self.b.op(
             "Transpose",
             &format!("{p}.attention.k_t"),
@@ -275,42 +398,72 @@ impl Net<'_> {
             &[&v],
             vec![attr_ints("perm", &[0, 2, 1, 3])],
         );
+        Ok(KeysValues { normed, ln, kt, v })
+    }
+
+    /// Multi-head attention of the queries from `normed` (`[B, Lq, d]`, the LayerNorm's output
+    /// at the query positions) over `kv`, merged back to `[B, Lq, d]` (before the projection).
+    /// Weights are block `p`'s; nodes are named under `node`.
+    #[allow(clippy::too_many_arguments)]
+    fn attention(
+        &mut self,
+        normed: &str,
+        kv: &KeysValues,
+        mask: &mut Mask,
+        queries: Queries,
+        p: &str,
+        node: &str,
+        c: &RunConfig,
+    ) -> Result<String> {
+        let m = &c.model;
+        let (d, heads) = (m.d_model, m.heads);
+        let hd = d / heads;
+        // q carries the 1/√hd of the scores.
+        let scale = 1.0 / (hd as f64).sqrt();
+        let q = self.linear_folded_as(
+            normed,
+            &format!("{p}.attention.qkv"),
+            &format!("{p}.attention.q"),
+            &format!("{node}.attention.q"),
+            d,
+            3 * d,
+            0..d,
+            Some(&kv.ln),
+            scale,
+        )?;
+        let q = self.reshape(
+            &q,
+            &format!("{node}.attention.q_heads"),
+            &[0, 0, heads as i64, hd as i64],
+        );
+        // q: [B, H, Lq, hd]; scores [B, H, Lq, L].
+        let q = self.b.op(
+            "Transpose",
+            &format!("{node}.attention.q_t"),
+            &[&q],
+            vec![attr_ints("perm", &[0, 2, 1, 3])],
+        );
         let scores = self.b.op(
             "MatMul",
-            &format!("{p}.attention.scores"),
-            &[&q, &kt],
+            &format!("{node}.attention.scores"),
+            &[&q, &kv.kt],
             vec![],
         );
-        let bias = match &mask.full {
-            Some(full) => full.clone(),
-            None => {
-                let shape = self
-                    .b
-                    .op("Shape", "attention_bias.shape", &[&scores], vec![]);
-                let full = self.b.op(
-                    "Expand",
-                    "attention_bias.full",
-                    &[&mask.bias, &shape],
-                    vec![],
-                );
-                mask.full = Some(full.clone());
-                full
-            }
-        };
+        let bias = mask.expanded(&mut self.b, queries, &scores);
         let masked = self.b.op(
             "Add",
-            &format!("{p}.attention.masked"),
+            &format!("{node}.attention.masked"),
             &[&scores, &bias],
             vec![],
         );
         // softmax(masked) · v, written out: the row max by a MaxPool whose one window covers the
         // whole key axis (kernel K, stride K, K − 1 of padding on the right, so any L ≤ K gives
         // one output), exp(masked − max), and the row sum by a MatMul with a column of ones;
-        // the division comes after the mix, on [B, H, L, hd].
+        // the division comes after the mix, on [B, H, Lq, hd].
         let k_len = m.context as i64;
         let row_max = self.b.op(
             "MaxPool",
-            &format!("{p}.attention.row_max"),
+            &format!("{node}.attention.row_max"),
             &[&masked],
             vec![
                 attr_ints("kernel_shape", &[1, k_len]),
@@ -320,73 +473,157 @@ impl Net<'_> {
         );
         let centered = self.b.op(
             "Sub",
-            &format!("{p}.attention.centered"),
+            &format!("{node}.attention.centered"),
             &[&masked, &row_max],
             vec![],
         );
         // Clamped so that masked entries come out as exp(−80) ≈ 1.8e-35 instead of a subnormal
         // (CPUs compute those slowly): against the row's largest weight, 1, it changes nothing.
-        let floor = self.b.scalar(&format!("{p}.attention.floor"), EXP_FLOOR);
+        let floor = self.b.scalar(&format!("{node}.attention.floor"), EXP_FLOOR);
         let centered = self.b.op(
             "Max",
-            &format!("{p}.attention.clamped"),
+            &format!("{node}.attention.clamped"),
             &[&centered, &floor],
             vec![],
         );
         let weights = self.b.op(
             "Exp",
-            &format!("{p}.attention.weights"),
+            &format!("{node}.attention.weights"),
             &[&centered],
             vec![],
         );
         let row_sum = self.b.op(
             "MatMul",
-            &format!("{p}.attention.row_sum"),
+            &format!("{node}.attention.row_sum"),
             &[&weights, &mask.ones],
             vec![],
         );
         let y = self.b.op(
             "MatMul",
-            &format!("{p}.attention.mix_unnormalized"),
-            &[&weights, &v],
+            &format!("{node}.attention.mix_unnormalized"),
+            &[&weights, &kv.v],
             vec![],
         );
         let y = self.b.op(
             "Div",
-            &format!("{p}.attention.mix"),
+            &format!("{node}.attention.mix"),
             &[&y, &row_sum],
             vec![],
         );
         let y = self.b.op(
             "Transpose",
-            &format!("{p}.attention.mix_t"),
+            &format!("{node}.attention.mix_t"),
             &[&y],
             vec![attr_ints("perm", &[0, 2, 1, 3])],
         );
-        let y = self.reshape(&y, &format!("{p}.attention.merged"), &[0, 0, d as i64]);
-        let y = self.linear(&y, &format!("{p}.attention.proj"), d, d)?;
-        let h = self
-            .b
-            .op("Add", &format!("{p}.attention_residual"), &[h, &y], vec![]);
+        Ok(self.reshape(&y, &format!("{node}.attention.merged"), &[0, 0, d as i64]))
+    }
 
-        let (f, ln) = self.layer_norm(&h, &format!("{p}.ln_ff"), d)?;
-        let ff_in = format!("{p}.ff_in");
-        let f = self.linear_folded(&f, &ff_in, &ff_in, d, m.d_ff, 0..m.d_ff, Some(&ln), 1.0)?;
-        let f = self.gelu(&f, &format!("{p}.ff_gelu"));
-        let f = self.linear(&f, &format!("{p}.ff_out"), m.d_ff, d)?;
+    /// `h + proj(y)`, then `+ FF(LN(·))`: the rest of block `p`, nodes named under `node`.
+    fn residual_and_feed_forward(
+        &mut self,
+        h: &str,
+        y: &str,
+        p: &str,
+        node: &str,
+        c: &RunConfig,
+    ) -> Result<String> {
+        let m = &c.model;
+        let d = m.d_model;
+        let proj = format!("{p}.attention.proj");
+        let y = self.linear_folded_as(
+            y,
+            &proj,
+            &proj,
+            &format!("{node}.attention.proj"),
+            d,
+            d,
+            0..d,
+            None,
+            1.0,
+        )?;
+        let h = self.b.op(
+            "Add",
+            &format!("{node}.attention_residual"),
+            &[h, &y],
+            vec![],
+        );
+        let (f, ln) = self.layer_norm_as(&h, &format!("{p}.ln_ff"), &format!("{node}.ln_ff"), d)?;
+        let (ff_in, ff_out) = (format!("{p}.ff_in"), format!("{p}.ff_out"));
+        let f = self.linear_folded_as(
+            &f,
+            &ff_in,
+            &ff_in,
+            &format!("{node}.ff_in"),
+            d,
+            m.d_ff,
+            0..m.d_ff,
+            Some(&ln),
+            1.0,
+        )?;
+        let f = self.gelu(&f, &format!("{node}.ff_gelu"));
+        let f = self.linear_folded_as(
+            &f,
+            &ff_out,
+            &ff_out,
+            &format!("{node}.ff_out"),
+            m.d_ff,
+            d,
+            0..d,
+            None,
+            1.0,
+        )?;
         Ok(self
             .b
-            .op("Add", &format!("{p}.ff_residual"), &[&h, &f], vec![]))
+            .op("Add", &format!("{node}.ff_residual"), &[&h, &f], vec![]))
     }
 }
 
-/// What every block's attention shares: the additive bias `[B, 1, L, L]`, the bias expanded to
-/// `[B, H, L, L]` (made by the first block, so no block adds with broadcasting), and a `[L, 1]`
+/// Which queries an attention computes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Queries {
+    /// Every position (the trainer's forward pass).
+    All,
+    /// Each window's last valid position only.
+    Last,
+}
+
+/// A block's attention LayerNorm output (its γ, β still to fold) and its keys and values.
+struct KeysValues {
+    normed: String,
+    ln: Affine,
+    kt: String,
+    v: String,
+}
+
+/// What every block's attention shares: the additive bias `[B, 1, L, L]` and, for queries at
+/// the last valid position only, `[B, 1, 1, L]` (0 at keys that are not padded: under right
+/// padding those are the keys that position may see); each bias expanded to the scores' full
+/// shape by the first block that adds it, so no block adds with broadcasting; and a `[L, 1]`
 /// column of ones for the softmax's row sums.
 struct Mask {
     bias: String,
+    bias_last: String,
     full: Option<String>,
+    full_last: Option<String>,
     ones: String,
+}
+
+impl Mask {
+    /// The bias for `queries`, at the shape of `scores`.
+    fn expanded(&mut self, b: &mut Builder, queries: Queries, scores: &str) -> String {
+        let (bias, full, name) = match queries {
+            Queries::All => (&self.bias, &mut self.full, "attention_bias"),
+            Queries::Last => (&self.bias_last, &mut self.full_last, "attention_bias_last"),
+        };
+        if let Some(full) = full {
+            return full.clone();
+        }
+        let shape = b.op("Shape", &format!("{name}.shape"), &[scores], vec![]);
+        let expanded = b.op("Expand", &format!("{name}.full"), &[bias, &shape], vec![]);
+        *full = Some(expanded.clone());
+        expanded
+    }
 }
 
 /// Builds the graph (nodes, initializers, typed inputs and outputs) of the run's network with
@@ -488,48 +725,77 @@ pub fn build_graph(c: &RunConfig, ckpt: &Checkpoint, opset: i64) -> Result<pb::G
         vec![],
     );
 
+    // For the last-position pass: keys that are not padded ([B, 1, 1, L]), and the one-hot
+    // `[B, 1, L]` of each window's last valid position, n − 1 for n valid tokens (right
+    // padding), as `position == n − 1` over the first `seq` of 0..K.
+    let bias_last = net.b.op(
+        "Where",
+        "attention_bias_last",
+        &[&valid, &zero_f, &masked_f],
+        vec![],
+    );
+    let select = {
+        let b = &mut net.b;
+        let valid = b.op("Not", "select.valid", &["pad_mask"], vec![]);
+        let valid = b.op(
+            "Cast",
+            "select.valid_f",
+            &[&valid],
+            vec![attr_int("to", DataType::Float as i64)],
+        );
+        let axis = b.i64("select.axis", &[1], &[1]);
+        let count = b.op(
+            "ReduceSum",
+            "select.count",
+            &[&valid, &axis],
+            vec![attr_int("keepdims", 1)],
+        );
+        let one = b.scalar("select.one", 1.0);
+        let last = b.op("Sub", "select.last_index", &[&count, &one], vec![]);
+        let positions: Vec<f32> = (0..k).map(|t| t as f32).collect();
+        let positions = b.f32("select.positions_k", &[k], &positions);
+        let positions = b.op(
+            "Slice",
+            "select.positions",
+            &[&positions, &zero, &seq, &axis0],
+            vec![],
+        );
+        let hit = b.op("Equal", "select.is_last", &[&positions, &last], vec![]);
+        let hit = b.op(
+            "Cast",
+            "select.one_hot",
+            &[&hit],
+            vec![attr_int("to", DataType::Float as i64)],
+        );
+        b.op("Unsqueeze", "select", &[&hit, &axis], vec![])
+    };
+
     let ones = net.b.f32("mask.ones_k", &[k, 1], &vec![1.0; k]);
     let ones = net
         .b
         .op("Slice", "mask.ones", &[&ones, &zero, &seq, &axis0], vec![]);
     let mut mask = Mask {
         bias,
+        bias_last,
         full: None,
+        full_last: None,
         ones,
     };
+    // Every block over every position; the last block also once more at the last valid
+    // position only, on the same keys and values, for the act outputs.
+    let mut h_last = None;
     for i in 0..m.layers {
-        h = net.block(&h, &mut mask, i, c)?;
+        let (out, kv) = net.block(&h, &mut mask, i, c)?;
+        if i + 1 == m.layers {
+            h_last = Some(net.block_last(&h, &kv, &select, &mut mask, i, c)?);
+        }
+        h = out;
     }
+    let h_last = h_last.expect("a model has at least one block");
     let (h, ln) = net.layer_norm(&h, "ln_final", d)?;
-
-    // The head's parameters, each from its rows of the head's linear layer.
-    let (mm, outputs) = (m.modes, head.outputs(m.modes, a));
-    let head_out = match head {
-        Head::Gmm => mm * (2 * a + 1),
-        Head::Gaussian => 2 * a,
-        Head::Deterministic => a,
-    };
-    let (lo, hi) = (m.log_std_min, m.log_std_max);
-    match head {
-        Head::Gmm => {
-            let ma = mm * a;
-            let means = net.head_rows(&h, &ln, "head.means_flat", d, head_out, 0..ma)?;
-            net.reshape(&means, "means", &[0, 0, mm as i64, a as i64]);
-            let raw = net.head_rows(&h, &ln, "head.log_stds_raw", d, head_out, ma..2 * ma)?;
-            let bounded = net.bound_log_std(&raw, "head.log_stds_flat", lo, hi);
-            net.reshape(&bounded, "log_stds", &[0, 0, mm as i64, a as i64]);
-            net.head_rows(&h, &ln, "logits", d, head_out, 2 * ma..2 * ma + mm)?;
-        }
-        Head::Gaussian => {
-            net.head_rows(&h, &ln, "mean", d, head_out, 0..a)?;
-            let raw = net.head_rows(&h, &ln, "head.log_std_raw", d, head_out, a..2 * a)?;
-            net.bound_log_std(&raw, "log_std", lo, hi);
-        }
-        Head::Deterministic => {
-            let pre = net.head_rows(&h, &ln, "head.action_pre", d, head_out, 0..a)?;
-            net.b.op("Tanh", "action", &[&pre], vec![]);
-        }
-    }
+    net.head(&h, &ln, c, false)?;
+    let (h_last, ln) = net.layer_norm_as(&h_last, "ln_final", "ln_final_last", d)?;
+    net.head(&h_last, &ln, c, true)?;
 
     let bs = || vec![Dim::Symbol("batch"), Dim::Symbol("seq")];
     let with = |tail: Vec<Dim>| {
@@ -548,9 +814,20 @@ pub fn build_graph(c: &RunConfig, ckpt: &Checkpoint, opset: i64) -> Result<pb::G
             value_info(i.name, dt, &with(fixed(&i.dims)))
         })
         .collect();
-    let output = outputs
+    let per_batch = |dims: &[usize]| {
+        let mut v = vec![Dim::Symbol("batch")];
+        v.extend(fixed(dims));
+        v
+    };
+    let output = head
+        .outputs(m.modes, a)
         .iter()
         .map(|(name, dims)| value_info(name, DataType::Float, &with(fixed(dims))))
+        .chain(
+            head.last_outputs(m.modes, a)
+                .iter()
+                .map(|(name, dims)| value_info(name, DataType::Float, &per_batch(dims))),
+        )
         .collect();
     let Net { b, .. } = net;
     Ok(pb::GraphProto {

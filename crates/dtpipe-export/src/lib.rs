@@ -4,7 +4,8 @@
 //!
 //! The graph computes the trainer's eval-mode forward pass (normalization included, so it takes
 //! raw observations, previous actions and returns-to-go) for symbolic `batch` and `seq ≤ K`, and
-//! outputs the head's parameters at every position. Its metadata carries what a runtime needs:
+//! outputs the head's parameters at every position and, as its act outputs, at each window's
+//! last valid position only (the last block's second, single-query pass). Its metadata carries what a runtime needs:
 //! obs keys and dims, K, head, the token rule (`prev_action`), the training returns'
 //! percentiles, reward spec, `env_args`.
 //!

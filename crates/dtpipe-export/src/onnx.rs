@@ -80,6 +80,12 @@ pub struct Builder {
 }
 
 impl Builder {
+    /// Whether an initializer named `name` exists (a second pass over the same weights reuses
+    /// them rather than storing them twice).
+    pub fn has_initializer(&self, name: &str) -> bool {
+        self.initializers.iter().any(|t| t.name == name)
+    }
+
     /// Adds `op(inputs)` with one output named `name` (also the node's name); returns `name`.
     pub fn op(
         &mut self,

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use dtpipe_core::Normalization;
-use dtpipe_runtime::{ForwardInput, Outputs, Policy};
+use dtpipe_runtime::{ForwardInput, Output, Outputs, Policy};
 use dtpipe_train::{DecisionTransformer, HeadOutput};
 use serde_json::json;
 use tch::{Device, Kind, Tensor};
@@ -95,6 +95,19 @@ pub fn worst_difference(
     reference: &HeadOutput,
     other: impl Fn(&str) -> Option<Vec<f32>>,
 ) -> Result<Difference> {
+    let reference = reference
+        .named()
+        .into_iter()
+        .map(|(name, t)| Ok((name.to_owned(), to_vec(t)?)))
+        .collect::<Result<Vec<_>>>()?;
+    worst_of(&reference, other)
+}
+
+/// The same over named reference values.
+fn worst_of(
+    reference: &[(String, Vec<f32>)],
+    other: impl Fn(&str) -> Option<Vec<f32>>,
+) -> Result<Difference> {
     let mut worst = Difference {
         relative: 0.0,
         output: String::new(),
@@ -102,8 +115,8 @@ pub fn worst_difference(
         tch: 0.0,
         other: 0.0,
     };
-    for (name, t) in reference.named() {
-        let want = to_vec(t)?;
+    for (name, want) in reference {
+        let name = name.as_str();
         let have = other(name).with_context(|| format!("no output `{name}`"))?;
         if want.len() != have.len() {
             bail!(
@@ -131,11 +144,39 @@ pub fn worst_difference(
     Ok(worst)
 }
 
-/// Both models on `windows`: tch's outputs, tract's, and the worst relative difference.
+/// Both models on `windows`: tch's outputs, tract's, and the worst relative difference; the
+/// same for the act outputs (tch's read at each window's last valid position).
 pub struct Comparison {
     pub reference: HeadOutput,
     pub outputs: Outputs,
     pub worst: Difference,
+    pub reference_last: Vec<(String, Vec<f32>)>,
+    pub outputs_last: Outputs,
+    pub worst_last: Difference,
+}
+
+impl Comparison {
+    /// The larger of the two differences.
+    pub fn worst_overall(&self) -> &Difference {
+        if self.worst_last.relative > self.worst.relative {
+            &self.worst_last
+        } else {
+            &self.worst
+        }
+    }
+}
+
+/// Each window's values at its last valid position, from per-position values of shape
+/// `[B, L, …]`, for windows of `lens` valid tokens.
+fn at_last_positions(values: &[f32], shape: &[usize], lens: &[usize]) -> Vec<f32> {
+    let (seq, width) = (shape[1], shape[2..].iter().product::<usize>());
+    lens.iter()
+        .enumerate()
+        .flat_map(|(b, &n)| {
+            let p = b * seq + n - 1;
+            values[p * width..(p + 1) * width].iter().copied()
+        })
+        .collect()
 }
 
 pub fn compare(
@@ -155,10 +196,37 @@ pub fn compare(
     let worst = worst_difference(&reference, |name| {
         outputs.get(name).ok().map(|o| o.data.clone())
     })?;
+
+    let input = &windows.input;
+    let lens: Vec<usize> = input
+        .pad_mask
+        .chunks(input.seq)
+        .map(|row| row.iter().filter(|&&p| !p).count())
+        .collect();
+    let last_names = policy.meta().head.last_output_names();
+    let reference_last = reference
+        .named()
+        .into_iter()
+        .zip(&last_names)
+        .map(|((_, t), last)| {
+            let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
+            Ok((
+                (*last).to_owned(),
+                at_last_positions(&to_vec(t)?, &shape, &lens),
+            ))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let outputs_last = policy.forward_last(input)?;
+    let worst_last = worst_of(&reference_last, |name| {
+        outputs_last.get(name).ok().map(|o| o.data.clone())
+    })?;
     Ok(Comparison {
         reference,
         outputs,
         worst,
+        reference_last,
+        outputs_last,
+        worst_last,
     })
 }
 
@@ -201,13 +269,11 @@ pub fn verify_export(
     for (seq, lens) in export_cases(m.context) {
         let windows = random_windows(&config.normalization, m.obs_dim, m.action_dim, seq, &lens)?;
         let c = compare(&model, &policy, &windows)?;
-        if c.worst.relative > TOLERANCE {
-            bail!(
-                "verification failed (seq {seq}): tract's {} > {TOLERANCE:.0e}",
-                c.worst
-            );
+        let case_worst = c.worst_overall();
+        if case_worst.relative > TOLERANCE {
+            bail!("verification failed (seq {seq}): tract's {case_worst} > {TOLERANCE:.0e}");
         }
-        worst = worst.max(c.worst.relative);
+        worst = worst.max(case_worst.relative);
         if check_file.is_some() {
             let mut tch_out = serde_json::Map::new();
             for (name, t) in c.reference.named() {
@@ -216,13 +282,16 @@ pub fn verify_export(
                     json!({"shape": t.size(), "data": to_vec(t)?}),
                 );
             }
+            for ((name, data), o) in c.reference_last.iter().zip(&c.outputs_last.0) {
+                tch_out.insert(name.clone(), json!({"shape": o.shape, "data": data}));
+            }
             let input = &windows.input;
             cases.push(json!({
                 "batch": input.batch, "seq": seq,
                 "obs": input.obs, "prev_action": input.prev_action, "rtg": input.rtg,
                 "pad_mask": input.pad_mask,
                 "tch": tch_out,
-                "tract": outputs_json(&c.outputs),
+                "tract": outputs_json(c.outputs.0.iter().chain(&c.outputs_last.0)),
             }));
         }
     }
@@ -233,10 +302,8 @@ pub fn verify_export(
     Ok(worst)
 }
 
-fn outputs_json(outputs: &Outputs) -> serde_json::Value {
+fn outputs_json<'a>(outputs: impl Iterator<Item = &'a Output>) -> serde_json::Value {
     let map: serde_json::Map<String, serde_json::Value> = outputs
-        .0
-        .iter()
         .map(|o| (o.name.clone(), json!({"shape": o.shape, "data": o.data})))
         .collect();
     serde_json::Value::Object(map)

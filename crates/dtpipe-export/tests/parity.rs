@@ -238,7 +238,7 @@ fn metadata_describes_the_run() {
     let config = dtpipe_train::RunConfig::load(run).unwrap();
     let policy = exported(run, 17);
     let meta = policy.meta();
-    assert_eq!(meta.format_version, 2);
+    assert_eq!(meta.format_version, 3);
     assert_eq!(meta.prev_action, config.data.prev_action);
     assert_eq!(meta.head, HeadKind::Gmm);
     assert_eq!(meta.modes, config.model.modes);

@@ -9,15 +9,18 @@
 //! ```text
 //! cargo bench -p dtpipe-runtime --bench latency [--features bench-tch] -- [--preset small,large]
 //!     [--context 3,20] [--batch 1,8] [--threads 1,2] [--iters 200] [--warmup 20]
-//!     [--symbolic] [--write-models DIR] [--json] [--profile]
+//!     [--symbolic] [--every-position] [--write-models DIR] [--json] [--profile]
 //! ```
 //!
 //! `--profile` instead prints, per config and batch, where the fixed-shape plan's time goes:
 //! milliseconds per forward pass by tract op, over `--iters` passes (single-threaded).
 //!
 //! `--symbolic` also times the policy with `fixed_plans` off (one plan with symbolic batch and
-//! seq). One line (or JSON object) per framework, config and thread count: median, min and p90
-//! milliseconds per step over `--iters` steps.
+//! seq). `--every-position` also times it choosing actions from the per-position outputs (as a
+//! format 2 file, or `PolicyOptions::last_outputs` off, does) instead of the act outputs. With
+//! more than one kind, each is timed twice in swapped order and keeps its best median. One line
+//! (or JSON object) per framework, config and thread count: median, min and p90 milliseconds
+//! per step over `--iters` steps.
 
 #[path = "../tests/common/mod.rs"]
 mod common;
@@ -36,6 +39,7 @@ struct Args {
     iters: usize,
     warmup: usize,
     symbolic: bool,
+    every_position: bool,
     write_models: Option<PathBuf>,
     json: bool,
     profile: bool,
@@ -54,6 +58,7 @@ fn parse_args() -> Args {
         iters: 200,
         warmup: 20,
         symbolic: false,
+        every_position: false,
         write_models: None,
         json: false,
         profile: false,
@@ -70,6 +75,7 @@ fn parse_args() -> Args {
             "--iters" => a.iters = value().parse().expect("iters"),
             "--warmup" => a.warmup = value().parse().expect("warmup"),
             "--symbolic" => a.symbolic = true,
+            "--every-position" => a.every_position = true,
             "--write-models" => a.write_models = Some(PathBuf::from(value())),
             "--json" => a.json = true,
             "--profile" => a.profile = true,
@@ -87,6 +93,7 @@ fn parse_args() -> Args {
         a.iters = 3;
         a.warmup = 1;
         a.symbolic = true;
+        a.every_position = true;
     }
     a
 }
@@ -329,19 +336,40 @@ fn main() {
                 std::fs::write(dir.join(format!("{preset}-k{k}.onnx")), &bytes).expect("write");
             }
             for &threads in &args.threads {
-                let mut kinds = vec![("tract", true)];
+                let opts = |fixed_plans, last_outputs| PolicyOptions {
+                    threads,
+                    fixed_plans,
+                    last_outputs,
+                };
+                let mut kinds = vec![("tract", opts(true, true))];
                 if args.symbolic {
-                    kinds.push(("tract-symbolic", false));
+                    kinds.push(("tract-symbolic", opts(false, true)));
                 }
-                for (name, fixed_plans) in kinds {
-                    let opts = PolicyOptions {
-                        threads,
-                        fixed_plans,
-                    };
-                    let policy = Policy::from_bytes_with(&bytes, opts).expect("policy");
-                    for &batch in &args.batches {
-                        let t = time_tract(&policy, batch, &args);
-                        report(&args, name, preset, k, batch, threads, &t);
+                if args.every_position {
+                    kinds.push(("tract-every-position", opts(true, false)));
+                }
+                let policies: Vec<(&str, Policy)> = kinds
+                    .into_iter()
+                    .map(|(name, o)| (name, Policy::from_bytes_with(&bytes, o).expect("policy")))
+                    .collect();
+                for &batch in &args.batches {
+                    // With several kinds, two rounds in swapped order; each kind's best median.
+                    let rounds = if policies.len() > 1 { 2 } else { 1 };
+                    let mut best: Vec<Option<Timing>> = policies.iter().map(|_| None).collect();
+                    for round in 0..rounds {
+                        let mut order: Vec<usize> = (0..policies.len()).collect();
+                        if round % 2 == 1 {
+                            order.reverse();
+                        }
+                        for i in order {
+                            let t = time_tract(&policies[i].1, batch, &args);
+                            if best[i].as_ref().is_none_or(|b| t.median < b.median) {
+                                best[i] = Some(t);
+                            }
+                        }
+                    }
+                    for ((name, _), t) in policies.iter().zip(best) {
+                        report(&args, name, preset, k, batch, threads, &t.expect("timed"));
                     }
                 }
                 #[cfg(feature = "bench-tch")]

@@ -363,15 +363,11 @@ impl Policy {
             );
             require!(!ep.is_empty(), Usage, "episode {i} has no observation yet");
         }
-        let outputs = self.forward_contexts(episodes)?;
-        let seq = self.window_len(episodes);
+        let outputs = self.forward_last(&self.contexts_input(episodes))?;
         episodes
             .iter_mut()
             .enumerate()
-            .map(|(b, ep)| {
-                let position = b * seq + ep.len() - 1;
-                select(meta, &outputs, position, ep.selection, &mut ep.rng)
-            })
+            .map(|(b, ep)| select(meta, &outputs, b, ep.selection, &mut ep.rng))
             .collect()
     }
 
@@ -385,18 +381,19 @@ impl Policy {
         }
     }
 
-    fn forward_contexts(&self, episodes: &[EpisodeContext]) -> Result<Outputs> {
+    /// The contexts as one batch of windows, right-padded to [`Self::window_len`].
+    fn contexts_input(&self, episodes: &[EpisodeContext]) -> ForwardInput {
         let meta = self.meta();
         let seq = self.window_len(episodes);
         let mut input = ForwardInput::padded(episodes.len(), seq, meta.obs_dim, meta.action_dim);
         for (b, ep) in episodes.iter().enumerate() {
             ep.write_input(&mut input, b);
         }
-        self.forward(&input)
+        input
     }
 }
 
-/// The action at flat position `p` (= batch row · seq + t) of the outputs.
+/// The action of window `p` from [`Policy::forward_last`]'s outputs.
 fn select(
     meta: &PolicyMeta,
     outputs: &Outputs,
@@ -415,21 +412,24 @@ fn select(
     };
     let squash = |u: Vec<f64>| u.into_iter().map(|x| x.tanh() as f32).collect::<Vec<f32>>();
     let action = match meta.head {
-        HeadKind::Deterministic => row("action", a)?.into_iter().map(|x| x as f32).collect(),
+        HeadKind::Deterministic => row("action_last", a)?
+            .into_iter()
+            .map(|x| x as f32)
+            .collect(),
         HeadKind::Gaussian => {
-            let mean = row("mean", a)?;
+            let mean = row("mean_last", a)?;
             match selection {
                 ActionSelection::Mode => squash(mean),
                 ActionSelection::Sample => {
-                    let log_std = row("log_std", a)?;
+                    let log_std = row("log_std_last", a)?;
                     squash(draw(&mean, &log_std, rng))
                 }
             }
         }
         HeadKind::Gmm => {
             let m = meta.modes;
-            let means = row("means", m * a)?;
-            let logits = row("logits", m)?;
+            let means = row("means_last", m * a)?;
+            let logits = row("logits_last", m)?;
             let k = match selection {
                 ActionSelection::Mode => argmax(&logits),
                 ActionSelection::Sample => categorical(&logits, rng.uniform()),
@@ -438,7 +438,7 @@ fn select(
             match selection {
                 ActionSelection::Mode => squash(mean.to_vec()),
                 ActionSelection::Sample => {
-                    let log_stds = row("log_stds", m * a)?;
+                    let log_stds = row("log_stds_last", m * a)?;
                     squash(draw(mean, &log_stds[k * a..(k + 1) * a], rng))
                 }
             }

@@ -1,8 +1,10 @@
 //! dtpipe's policy runtime: runs an ONNX policy written by `dtpipe export-onnx` with tract.
 //!
 //! [`Policy::load`] reads the file's metadata (`schemas/policy-onnx.md`), checks the graph
-//! against the contract and builds an optimized tract plan with symbolic batch and sequence
-//! length; with [`PolicyOptions::fixed_plans`] (the default) it also keeps a plan with both
+//! against the contract and builds optimized tract plans with symbolic batch and sequence
+//! length: one for the per-position outputs ([`Policy::forward`]) and one for the act outputs,
+//! the head at each window's last valid position only ([`Policy::forward_last`], what actions
+//! are chosen from; a format 2 file without them reads the per-position outputs there). With [`PolicyOptions::fixed_plans`] (the default) it also keeps a plan with both
 //! fixed, one per batch size it runs, and pads `act` windows to K so that one plan serves every
 //! step. [`PolicyOptions::threads`] lets a batch run in parts on that many threads (a single
 //! window on tract's multithreaded matrix products). An [`EpisodeContext`] keeps the last K

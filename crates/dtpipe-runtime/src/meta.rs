@@ -45,24 +45,39 @@ fn check_graph(meta: &PolicyMeta, model: &pb::ModelProto) -> Result<()> {
         check_value(info, dt, &with_batch_seq(&input.dims))?;
     }
     let outputs: Vec<&str> = graph.output.iter().map(|o| o.name.as_str()).collect();
-    let expected = meta.outputs();
+    // Per position `[batch, seq, …]`, then (format 3 on) at the last position `[batch, …]`.
+    let expected: Vec<(&str, Vec<Option<usize>>)> = meta
+        .outputs()
+        .into_iter()
+        .map(|(n, dims)| (n, leading(2, &dims)))
+        .chain(
+            meta.last_outputs()
+                .into_iter()
+                .map(|(n, dims)| (n, leading(1, &dims))),
+        )
+        .collect();
     let expected_names: Vec<&str> = expected.iter().map(|(n, _)| *n).collect();
     require!(
         outputs == expected_names,
         Graph,
-        "graph outputs are {outputs:?}, a {} head's are {expected_names:?}",
-        meta.head.name()
+        "graph outputs are {outputs:?}, a {} head's in format {} are {expected_names:?}",
+        meta.head.name(),
+        meta.format_version
     );
     for (info, (_, dims)) in graph.output.iter().zip(&expected) {
-        check_value(info, DataType::Float, &with_batch_seq(dims))?;
+        check_value(info, DataType::Float, dims)?;
     }
     Ok(())
 }
 
 /// `[batch, seq, dims...]` with batch and seq symbolic.
 fn with_batch_seq(dims: &[usize]) -> Vec<Option<usize>> {
-    [None, None]
-        .into_iter()
+    leading(2, dims)
+}
+
+/// `symbolic` leading dims (batch, then seq), then `dims`.
+fn leading(symbolic: usize, dims: &[usize]) -> Vec<Option<usize>> {
+    std::iter::repeat_n(None, symbolic)
         .chain(dims.iter().map(|&n| Some(n)))
         .collect()
 }

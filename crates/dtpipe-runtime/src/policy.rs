@@ -79,6 +79,11 @@ pub struct PolicyOptions {
     /// first time that size comes, and pad every `act` window to K tokens. Without it, every call
     /// runs the plan with symbolic batch and seq, on windows as long as the longest one.
     pub fixed_plans: bool,
+    /// Choose actions from the graph's act outputs (the head at each window's last valid
+    /// position only; format 3 on), which skip the last block's work at every other position.
+    /// Off, or for a format 2 file, actions are read from the per-position outputs at that
+    /// position. The two agree to float rounding.
+    pub last_outputs: bool,
 }
 
 impl Default for PolicyOptions {
@@ -86,20 +91,72 @@ impl Default for PolicyOptions {
         Self {
             threads: 1,
             fixed_plans: true,
+            last_outputs: true,
         }
     }
 }
 
-/// A loaded policy: its metadata, the graph's optimized plan with symbolic batch and seq, and
-/// the fixed-shape plans made so far.
+/// One set of the graph's outputs: their names, the decluttered graph that computes only them
+/// (symbolic batch and seq), its optimized plan, and the fixed-shape plans made so far.
+struct Plans {
+    names: Vec<&'static str>,
+    /// The decluttered graph with symbolic dims, from which fixed-shape plans are made.
+    model: TypedModel,
+    symbolic: Plan,
+    /// Plans for seq = K, by batch size.
+    fixed: Mutex<HashMap<usize, Plan>>,
+}
+
+impl Plans {
+    fn new(graph: &InferenceModel, names: Vec<&'static str>) -> Result<Self> {
+        let mut graph = graph.clone();
+        let model = graph
+            .select_outputs_by_name(&names)
+            .and_then(|()| graph.into_typed())
+            .and_then(|m| m.into_decluttered())
+            .map_err(|e| RuntimeError::Graph(format!("tract cannot load the graph: {e:?}")))?;
+        let symbolic = optimize(model.clone())?;
+        Ok(Self {
+            names,
+            model,
+            symbolic,
+            fixed: Mutex::new(HashMap::new()),
+        })
+    }
+
+    /// The plan for `batch` windows of `seq` tokens: the fixed-shape one when `seq` is K (made
+    /// now if this batch size is new and there is room), else the symbolic one.
+    fn plan_for(&self, batch: usize, seq: usize, k: usize, fixed_plans: bool) -> Result<Plan> {
+        if !fixed_plans || seq != k {
+            return Ok(self.symbolic.clone());
+        }
+        let mut fixed = self.fixed.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(plan) = fixed.get(&batch) {
+            return Ok(plan.clone());
+        }
+        if fixed.len() >= MAX_FIXED_PLANS {
+            return Ok(self.symbolic.clone());
+        }
+        let values = HashMap::from([
+            (self.model.sym("batch"), TDim::Val(batch as i64)),
+            (self.model.sym("seq"), TDim::Val(seq as i64)),
+        ]);
+        let model = self.model.set_symbols(&values).map_err(|e| {
+            RuntimeError::Graph(format!("tract cannot fix batch {batch} × seq {seq}: {e:?}"))
+        })?;
+        let plan = optimize(model)?;
+        fixed.insert(batch, plan.clone());
+        Ok(plan)
+    }
+}
+
+/// A loaded policy: its metadata, and plans for the graph's per-position outputs and (format 3
+/// on) its act outputs.
 pub struct Policy {
     meta: PolicyMeta,
     opts: PolicyOptions,
-    /// The decluttered graph with symbolic dims, from which fixed-shape plans are made.
-    model: TypedModel,
-    plan: Plan,
-    /// Plans for seq = K, by batch size.
-    fixed: Mutex<HashMap<usize, Plan>>,
+    positions: Plans,
+    last: Option<Plans>,
     executor: Executor,
 }
 
@@ -144,18 +201,19 @@ impl Policy {
             .proto_model_for_read(&mut &bytes[..])
             .map_err(|e| RuntimeError::NotAPolicy(format!("not an ONNX model: {e}")))?;
         let meta = crate::meta::read_meta(&proto)?;
-        let model = onnx
+        let graph = onnx
             .model_for_proto_model(&proto)
-            .and_then(|m| m.into_typed())
-            .and_then(|m| m.into_decluttered())
             .map_err(|e| RuntimeError::Graph(format!("tract cannot load the graph: {e:?}")))?;
-        let plan = optimize(model.clone())?;
+        let positions = Plans::new(&graph, meta.head.output_names())?;
+        let last = match meta.has_last_outputs() {
+            true => Some(Plans::new(&graph, meta.head.last_output_names())?),
+            false => None,
+        };
         Ok(Self {
             meta,
             opts,
-            model,
-            plan,
-            fixed: Mutex::new(HashMap::new()),
+            positions,
+            last,
             executor: executor(opts.threads)?,
         })
     }
@@ -164,36 +222,17 @@ impl Policy {
         self.opts
     }
 
-    /// The plan for `batch` windows of `seq` tokens: the fixed-shape one when `seq` is K (made
-    /// now if this batch size is new and there is room), else the symbolic one.
-    fn plan_for(&self, batch: usize, seq: usize) -> Result<Plan> {
-        if !self.opts.fixed_plans || seq != self.meta.context {
-            return Ok(self.plan.clone());
-        }
-        let mut fixed = self.fixed.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some(plan) = fixed.get(&batch) {
-            return Ok(plan.clone());
-        }
-        if fixed.len() >= MAX_FIXED_PLANS {
-            return Ok(self.plan.clone());
-        }
-        let values = HashMap::from([
-            (self.model.sym("batch"), TDim::Val(batch as i64)),
-            (self.model.sym("seq"), TDim::Val(seq as i64)),
-        ]);
-        let model = self.model.set_symbols(&values).map_err(|e| {
-            RuntimeError::Graph(format!("tract cannot fix batch {batch} × seq {seq}: {e:?}"))
-        })?;
-        let plan = optimize(model)?;
-        fixed.insert(batch, plan.clone());
-        Ok(plan)
-    }
-
-    /// Batch sizes with a fixed-shape plan so far.
+    /// Batch sizes with a fixed-shape plan so far, for either set of outputs.
     pub fn fixed_batch_sizes(&self) -> Vec<usize> {
-        let fixed = self.fixed.lock().unwrap_or_else(|e| e.into_inner());
-        let mut sizes: Vec<usize> = fixed.keys().copied().collect();
+        let mut sizes: Vec<usize> = std::iter::once(&self.positions)
+            .chain(&self.last)
+            .flat_map(|plans| {
+                let fixed = plans.fixed.lock().unwrap_or_else(|e| e.into_inner());
+                fixed.keys().copied().collect::<Vec<_>>()
+            })
+            .collect();
         sizes.sort_unstable();
+        sizes.dedup();
         sizes
     }
 
@@ -201,12 +240,71 @@ impl Policy {
         &self.meta
     }
 
-    /// Runs the graph on a batch of windows.
+    /// Whether `act` runs the graph's act outputs (format 3 and [`PolicyOptions::last_outputs`]).
+    pub fn uses_last_outputs(&self) -> bool {
+        self.opts.last_outputs && self.last.is_some()
+    }
+
+    /// Runs the graph on a batch of windows: the head's parameters at every position,
+    /// `[batch, seq, …]`, named as [`HeadKind::outputs`](dtpipe_core::HeadKind::outputs).
     pub fn forward(&self, input: &ForwardInput) -> Result<Outputs> {
         self.check_input(input)?;
+        self.run_parts(&self.positions, input)
+    }
+
+    /// The head's parameters at each window's last valid position (right padding: position
+    /// n − 1 of n valid tokens), `[batch, …]`, named as
+    /// [`HeadKind::last_outputs`](dtpipe_core::HeadKind::last_outputs): what an action is chosen
+    /// from. From the act outputs when [`Self::uses_last_outputs`], else read from
+    /// [`Self::forward`]'s.
+    pub fn forward_last(&self, input: &ForwardInput) -> Result<Outputs> {
+        self.check_input(input)?;
+        let seq = input.seq;
+        let lens: Vec<usize> = input
+            .pad_mask
+            .chunks(seq)
+            .map(|row| row.iter().filter(|&&p| !p).count())
+            .collect();
+        if let Some(b) = lens.iter().position(|&n| n == 0) {
+            fail!(Usage, "window {b} has no valid token");
+        }
+        if self.uses_last_outputs() {
+            let last = self.last.as_ref().expect("uses_last_outputs");
+            return self.run_parts(last, input);
+        }
+        let positions = self.run_parts(&self.positions, input)?;
+        let names = self.meta.head.last_output_names();
+        let outputs = positions
+            .0
+            .into_iter()
+            .zip(names)
+            .map(|(o, name)| {
+                let width: usize = o.shape[2..].iter().product();
+                let data = lens
+                    .iter()
+                    .enumerate()
+                    .flat_map(|(b, &n)| {
+                        let p = b * seq + n - 1;
+                        o.data[p * width..(p + 1) * width].iter().copied()
+                    })
+                    .collect();
+                let mut shape = vec![o.shape[0]];
+                shape.extend_from_slice(&o.shape[2..]);
+                Output {
+                    name: name.to_owned(),
+                    shape,
+                    data,
+                }
+            })
+            .collect();
+        Ok(Outputs(outputs))
+    }
+
+    /// `plans` on the batch, cut into one part per thread when it has two windows or more.
+    fn run_parts(&self, plans: &Plans, input: &ForwardInput) -> Result<Outputs> {
         let parts = self.opts.threads.min(input.batch);
         if parts < 2 {
-            return self.run(input, &self.executor);
+            return self.run(plans, input, &self.executor);
         }
         // Why parts, not tract's threads: a policy's matrix products are small (a `small` K = 20
         // batch of 8 has ~0.2 ms ones), too short to split well, while windows are independent.
@@ -216,9 +314,9 @@ impl Policy {
             let (first, rest) = chunks.split_first().expect("at least two parts");
             let handles: Vec<_> = rest
                 .iter()
-                .map(|chunk| scope.spawn(|| self.run(chunk, &single)))
+                .map(|chunk| scope.spawn(|| self.run(plans, chunk, &single)))
                 .collect();
-            let mut results = vec![self.run(first, &single)];
+            let mut results = vec![self.run(plans, first, &single)];
             results.extend(handles.into_iter().map(|h| {
                 h.join()
                     .unwrap_or_else(|_| Err(RuntimeError::Run("a policy thread panicked".into())))
@@ -255,7 +353,7 @@ impl Policy {
     }
 
     /// One plan run on the calling thread (tract's matrix products on `executor`).
-    fn run(&self, input: &ForwardInput, executor: &Executor) -> Result<Outputs> {
+    fn run(&self, plans: &Plans, input: &ForwardInput, executor: &Executor) -> Result<Outputs> {
         let (b, l) = (input.batch, input.seq);
         let (s, a) = (self.meta.obs_dim, self.meta.action_dim);
         let tensor = |e: TractError| RuntimeError::Usage(format!("bad input shape: {e}"));
@@ -273,11 +371,11 @@ impl Policy {
                 .map_err(tensor)?
                 .into(),
         ];
-        let plan = self.plan_for(b, l)?;
+        let plan = plans.plan_for(b, l, self.meta.context, self.opts.fixed_plans)?;
         let result =
             multithread::multithread_tract_scope(executor.clone(), || plan.run(tensors))
                 .map_err(|e| RuntimeError::Run(format!("tract failed to run the policy: {e:?}")))?;
-        let names = self.meta.head.output_names();
+        let names = &plans.names;
         if result.len() != names.len() {
             fail!(
                 Run,

@@ -338,6 +338,7 @@ fn fixed_shape_plans_threads_and_the_symbolic_plan_agree() {
             PolicyOptions {
                 threads,
                 fixed_plans,
+                ..PolicyOptions::default()
             },
         )
         .unwrap()
@@ -415,7 +416,7 @@ fn a_batch_cut_into_uneven_parts_gives_the_whole_batch_rows() {
             &bytes,
             PolicyOptions {
                 threads,
-                fixed_plans: true,
+                ..PolicyOptions::default()
             },
         )
         .unwrap()
@@ -465,6 +466,7 @@ fn fixed_shape_plans_stop_at_the_cap_and_zero_threads_are_refused() {
         PolicyOptions {
             threads: 0,
             fixed_plans: true,
+            last_outputs: true,
         },
     )
     .unwrap_err()
@@ -484,7 +486,7 @@ fn a_batch_steps_each_episode_bit_for_bit_as_alone() {
             &bytes,
             PolicyOptions {
                 threads,
-                fixed_plans: true,
+                ..PolicyOptions::default()
             },
         )
         .unwrap();
@@ -508,4 +510,141 @@ fn a_batch_steps_each_episode_bit_for_bit_as_alone() {
             }
         }
     }
+}
+
+/// Windows of 1..=seq valid tokens (row r holds 1 + r mod seq), right-padded to `seq`.
+fn uneven_windows(b: usize, seq: usize, s: usize, a: usize) -> ForwardInput {
+    ForwardInput {
+        batch: b,
+        seq,
+        obs: (0..b * seq * s).map(|i| (i as f32 * 0.37).sin()).collect(),
+        prev_action: (0..b * seq * a).map(|i| (i as f32 * 0.11).cos()).collect(),
+        rtg: (0..b * seq).map(|i| 100.0 + i as f32).collect(),
+        pad_mask: (0..b * seq).map(|i| i % seq > (i / seq) % seq).collect(),
+    }
+}
+
+#[test]
+fn act_outputs_are_the_per_position_outputs_at_each_windows_last_valid_token() {
+    for head in ["gmm", "gaussian", "deterministic"] {
+        let bytes = common::bytes(head, 4);
+        let with = |last_outputs| {
+            Policy::from_bytes_with(
+                &bytes,
+                PolicyOptions {
+                    last_outputs,
+                    ..PolicyOptions::default()
+                },
+            )
+            .unwrap()
+        };
+        let (graph, read) = (with(true), with(false));
+        assert!(graph.uses_last_outputs() && !read.uses_last_outputs());
+        let (s, a) = (graph.meta().obs_dim, graph.meta().action_dim);
+        // Full windows (the fixed-shape plan) and shorter ones (the symbolic plan).
+        for seq in [4, 3, 1] {
+            let input = uneven_windows(5, seq, s, a);
+            let from_graph = graph.forward_last(&input).unwrap();
+            let from_positions = read.forward_last(&input).unwrap();
+            let names: Vec<&str> = from_graph.0.iter().map(|o| o.name.as_str()).collect();
+            assert_eq!(names, HeadKind::parse(head).unwrap().last_output_names());
+            assert_close(&from_positions, &from_graph, &format!("{head}, seq {seq}"));
+            // Read by hand: row r at position (1 + r mod seq) − 1 of the per-position outputs.
+            let positions = read.forward(&input).unwrap();
+            for (o, last) in positions.0.iter().zip(&from_positions.0) {
+                let width: usize = o.shape[2..].iter().product();
+                assert_eq!(last.shape[0], 5);
+                assert_eq!(&last.shape[1..], &o.shape[2..]);
+                for r in 0..5 {
+                    let p = r * seq + r % seq;
+                    assert_eq!(
+                        last.data[r * width..(r + 1) * width],
+                        o.data[p * width..(p + 1) * width],
+                        "{head}, {}, row {r}",
+                        o.name
+                    );
+                }
+            }
+        }
+        let mut empty = uneven_windows(2, 3, s, a);
+        empty.pad_mask[3..].fill(true);
+        let e = graph.forward_last(&empty).unwrap_err().to_string();
+        assert!(e.contains("window 1 has no valid token"), "{e}");
+    }
+}
+
+#[test]
+fn act_outputs_choose_the_actions_that_reading_every_position_chooses() {
+    let bytes = common::bytes("gmm", 3);
+    let with = |last_outputs| {
+        Policy::from_bytes_with(
+            &bytes,
+            PolicyOptions {
+                last_outputs,
+                ..PolicyOptions::default()
+            },
+        )
+        .unwrap()
+    };
+    let (graph, read) = (with(true), with(false));
+    for selection in [ActionSelection::Mode, ActionSelection::Sample] {
+        let opts = |seed| EpisodeOptions {
+            selection,
+            ..sample(seed)
+        };
+        let mut a: Vec<EpisodeContext> = (0..3).map(|i| graph.episode(opts(i)).unwrap()).collect();
+        let mut b: Vec<EpisodeContext> = (0..3).map(|i| read.episode(opts(i)).unwrap()).collect();
+        // Past K, so windows are both shorter than K and full.
+        for t in 0..6 {
+            let observations: Vec<Vec<f32>> = (0..3).map(|i| obs(t + i)).collect();
+            let refs: Vec<&[f32]> = observations.iter().map(Vec::as_slice).collect();
+            let x = graph.act_batch(&mut a, &refs).unwrap();
+            let y = read.act_batch(&mut b, &refs).unwrap();
+            for (u, v) in x.iter().flatten().zip(y.iter().flatten()) {
+                assert!((u - v).abs() <= 1e-5, "{selection:?} step {t}: {u} vs {v}");
+            }
+        }
+    }
+}
+
+#[test]
+fn a_format_2_file_without_act_outputs_runs_the_same() {
+    let mut model = common::model("gmm", 3);
+    let graph = model.graph.as_mut().unwrap();
+    graph.output.retain(|o| !o.name.ends_with("_last"));
+    assert_eq!(graph.output.len(), 3);
+    for p in &mut model.metadata_props {
+        if p.key == "dtpipe.format_version" {
+            p.value = "2".into();
+        }
+    }
+    let old = Policy::from_bytes(&model.encode_to_vec()).expect("a format 2 file loads");
+    assert_eq!(old.meta().format_version, 2);
+    assert!(!old.uses_last_outputs());
+    let read = Policy::from_bytes_with(
+        &common::bytes("gmm", 3),
+        PolicyOptions {
+            last_outputs: false,
+            ..PolicyOptions::default()
+        },
+    )
+    .unwrap();
+    let mut x = old.episode(sample(7)).unwrap();
+    let mut y = read.episode(sample(7)).unwrap();
+    for t in 0..5 {
+        assert_eq!(
+            old.act(&mut x, &obs(t)).unwrap(),
+            read.act(&mut y, &obs(t)).unwrap(),
+            "step {t}"
+        );
+    }
+    // A format 3 file must have its act outputs.
+    let mut model = common::model("gmm", 3);
+    let graph = model.graph.as_mut().unwrap();
+    graph.output.retain(|o| !o.name.ends_with("_last"));
+    let e = format!(
+        "{:#}",
+        Policy::from_bytes(&model.encode_to_vec()).unwrap_err()
+    );
+    assert!(e.contains("means_last") && e.contains("format 3"), "{e}");
 }
