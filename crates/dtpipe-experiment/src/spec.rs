@@ -285,6 +285,31 @@ seed = 2
     }
 
     #[test]
+    fn every_experiment_file_shipped_loads_with_its_own_name_and_directories() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../pipelines");
+        let mut names = std::collections::BTreeSet::new();
+        let mut found = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let text = std::fs::read_to_string(&path).unwrap_or_default();
+            // Training configurations (`dtpipe train --config`) live here too.
+            if path.extension().is_none_or(|e| e != "toml") || !text.contains("[[method]]") {
+                continue;
+            }
+            let spec = Experiment::load(&path).unwrap_or_else(|e| panic!("{e:#}"));
+            assert!(
+                names.insert(spec.name.clone()),
+                "{}: name used twice",
+                spec.name
+            );
+            assert!(spec.work_dir().ends_with(&spec.name));
+            assert!(spec.results_dir().ends_with(&spec.name));
+            found += 1;
+        }
+        assert!(found >= 5, "{found} experiment files in {}", dir.display());
+    }
+
+    #[test]
     fn a_methods_other_keys_are_its_train_flags() {
         let spec = parse(TINY).unwrap();
         assert_eq!(spec.method[0].train["method"].as_str(), Some("bc"));
