@@ -1,24 +1,29 @@
-"""Where one evaluation env step goes: plain robosuite beside our worker's step, part by part, and
-beside a whole `dtpipe eval` step (1 worker), in one run on the same machine.
+"""Where one evaluation env step goes: a whole `dtpipe eval` step (1 worker) beside plain
+robosuite and our worker's step, part by part, all on the same episodes, in one run on the same
+machine.
 
     .venv/bin/python python/bench/step_breakdown.py [--task lift] [--episodes 6] [--horizon 100]
 
-Rows (ms per env step, medians over episodes; the plain and worker loops alternate episode by
-episode, on the same reset seeds and the same uniform random actions):
+First a `dtpipe eval --workers 1` of a tiny DT-3 (`--episodes` episodes) runs with its worker
+tracing (`DTPIPE_SIM_TRACE`): each reset's seed, each step's action and the seconds each request
+took inside the worker. Then plain robosuite and our worker replay exactly those episodes (same
+reset seeds, same actions), alternating episode by episode. Rows (ms per env step, medians over
+episodes, each episode's reset spread over its steps):
 
 - `plain robosuite`: an env built from the same env_args as the worker's (the worker's own
   builder: `robosuite.make` with them), `env.reset()` then `env.step(action)` and nothing else;
   its obs are robosuite's own step dict.
 - `our worker` (`op_reset`, then `op_step` each step) and its parts: the episode's `reset`
-  (`op_reset`, spread over its steps); `env.step`; `sim.forward` (the obs must be those of the final
-  state, as robomimic's datasets hold); the obs recompute (two forced observable updates and the
-  dict of lists); `reward` and `success` (both recomputed from the final state); the flattened
-  sim `state` and the `gripper_action` (only collection needs them); then JSON-encoding the reply
-  as the worker's framing does.
-- `dtpipe eval, 1 worker`: a whole evaluation step seen from Rust (`wall_s / env_steps` of a
-  `dtpipe eval --workers 1` run of the same episodes with a tiny DT-3 that never succeeds), and its
-  policy part; what remains beyond the worker's own step is the pipe, JSON decoding in Rust and
-  the lockstep wait.
+  (`op_reset`); `env.step`; `sim.forward` (the obs must be those of the final state, as
+  robomimic's datasets hold); the obs recompute (two forced observable updates and the dict of
+  lists); `reward` and `success` (both recomputed from the final state); the flattened sim
+  `state` and the `gripper_action` (only collection needs them); then JSON-encoding the reply as
+  the worker's framing does.
+- `dtpipe eval, 1 worker`: the evaluation's `wall_s / env_steps`, and its parts: the requests'
+  time inside the served worker (its trace: resets, their `info`, steps), the policy (the
+  report's), and the rest: pipe, framing, JSON on both sides, Rust's threads and the wait.
+
+With `--no-eval`, the loops replay uniform random actions instead and the eval rows are left out.
 """
 
 import argparse
@@ -38,12 +43,42 @@ sys.path.insert(0, str(REPO / "python" / "tests"))
 from machine import cpu_name  # noqa: E402
 
 
+def run_traced_eval(args):
+    """`dtpipe eval --workers 1` of a tiny DT-3 with its worker tracing: the report's throughput
+    and the worker's trace (one entry per request)."""
+    from dtpipe_cli import DTPIPE, lift_policy
+
+    work = Path(tempfile.mkdtemp(prefix="bench-step-"))
+    policy = lift_policy(work)
+    report = work / "eval.json"
+    traces = work / "trace"
+    traces.mkdir()
+    subprocess.run([DTPIPE, "eval", "--policy", str(policy), "--episodes", str(args.episodes),
+                    "--workers", "1", "--horizon", str(args.horizon), "--seed", "9",
+                    "--report", str(report)], check=True, stdout=subprocess.DEVNULL,
+                   env={**os.environ, "DTPIPE_LOG": "warn", "DTPIPE_SIM_TRACE": str(traces)})
+    (trace_file,) = traces.glob("trace-*.json")  # one worker, never restarted
+    return json.loads(report.read_text())["throughput"], json.loads(trace_file.read_text())
+
+
+def episodes_of(trace):
+    """The traced episodes: (reset seed, [actions]) in the order they ran."""
+    episodes = []
+    for entry in trace:
+        if entry["op"] == "reset":
+            episodes.append((entry["seed"], []))
+        elif entry["op"] == "step":
+            episodes[-1][1].append(entry["action"])
+    return [e for e in episodes if e[1]]
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="lift", choices=["lift", "can"])
     p.add_argument("--episodes", type=int, default=6, help="episodes per loop (each alternates)")
     p.add_argument("--horizon", type=int, default=100)
-    p.add_argument("--no-eval", action="store_true", help="leave out the dtpipe eval row")
+    p.add_argument("--no-eval", action="store_true",
+                   help="replay random actions and leave out the dtpipe eval rows")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
 
@@ -51,15 +86,21 @@ def main():
 
     from dtpipe_sim.worker import SimWorker
 
+    throughput, trace = (None, None) if args.no_eval else run_traced_eval(args)
+
     worker = SimWorker()
     worker.op_make({"task": args.task})
     plain, _ = SimWorker._build(worker.env_args)
-    rng = np.random.default_rng(0)
-    actions = rng.uniform(-1.0, 1.0, (args.episodes, args.horizon, int(worker.env.action_dim)))
-    seeds = [2**31 + 100 + e for e in range(args.episodes)]
+    action_dim = int(worker.env.action_dim)
+    if trace is None:
+        rng = np.random.default_rng(0)
+        episodes = [(2**31 + 100 + e, rng.uniform(-1.0, 1.0, (args.horizon, action_dim)))
+                    for e in range(args.episodes)]
+    else:
+        episodes = [(seed, np.asarray(actions)) for seed, actions in episodes_of(trace)]
     # One-time costs (first reset and step) out of the timing.
-    worker.op_reset({"seed": seeds[0]})
-    worker.op_step({"action": [0.0] * int(worker.env.action_dim)})
+    worker.op_reset({"seed": episodes[0][0]})
+    worker.op_step({"action": [0.0] * action_dim})
     plain.reset()
     plain.step(np.zeros(int(plain.action_dim)))
 
@@ -67,20 +108,21 @@ def main():
              "gripper_action", "JSON encode"]
     per_episode = {k: [] for k in ["plain robosuite", "our worker", *parts]}
     env = worker.env
-    for e in range(args.episodes):
+    for seed, actions in episodes:
+        steps = len(actions)
         # Plain robosuite.
-        plain.rng.bit_generator.state = np.random.default_rng(seeds[e]).bit_generator.state
+        plain.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
         t0 = time.perf_counter()
         plain.reset()
-        for a in actions[e]:
+        for a in actions:
             plain.step(a)
-        per_episode["plain robosuite"].append((time.perf_counter() - t0) / args.horizon)
+        per_episode["plain robosuite"].append((time.perf_counter() - t0) / steps)
         # Our worker's step, part by part (the body of SimWorker.op_step, timed).
         acc = dict.fromkeys(parts, 0.0)
         t_all = time.perf_counter()
-        worker.op_reset({"seed": seeds[e]})
+        worker.op_reset({"seed": seed})
         acc["reset"] = time.perf_counter() - t_all
-        for a in actions[e]:
+        for a in actions:
             t = time.perf_counter()
             env.step(a)
             t1 = time.perf_counter()
@@ -103,28 +145,23 @@ def main():
             for k, (x, y) in zip(parts[1:], [(t, t1), (t1, t2), (t2, t3), (t3, t4), (t4, t5),
                                           (t5, t6), (t6, t7), (t7, t8)]):
                 acc[k] += y - x
-        per_episode["our worker"].append((time.perf_counter() - t_all) / args.horizon)
+        per_episode["our worker"].append((time.perf_counter() - t_all) / steps)
         for k in parts:
-            per_episode[k].append(acc[k] / args.horizon)
+            per_episode[k].append(acc[k] / steps)
 
     ms = {k: 1e3 * statistics.median(v) for k, v in per_episode.items()}
     eval_row = None
-    if not args.no_eval:
-        from dtpipe_cli import DTPIPE, lift_policy
+    if throughput is not None:
+        env_steps = throughput["env_steps"]
+        served = {op: 1e3 * sum(e["s"] for e in trace if e["op"] == op) / env_steps
+                  for op in ("reset", "info", "step")}
+        eval_row = {"ms_per_step": 1e3 * throughput["wall_s"] / env_steps,
+                    "policy_ms": throughput["policy_ms_per_step"], "served_ms": served}
 
-        work = Path(tempfile.mkdtemp(prefix="bench-step-"))
-        policy = lift_policy(work)
-        report = work / "eval.json"
-        subprocess.run([DTPIPE, "eval", "--policy", str(policy), "--episodes", str(args.episodes),
-                        "--workers", "1", "--horizon", str(args.horizon), "--seed", "9",
-                        "--report", str(report)], check=True, stdout=subprocess.DEVNULL,
-                       env={**os.environ, "DTPIPE_LOG": "warn"})
-        t = json.loads(report.read_text())["throughput"]
-        eval_row = {"ms_per_step": 1e3 * t["wall_s"] / t["env_steps"],
-                    "policy_ms": t["policy_ms_per_step"]}
-
+    total_steps = sum(len(a) for _, a in episodes)
     print(f"CPU: {cpu_name()} ({os.cpu_count()} logical), load {os.getloadavg()[0]:.2f}; "
-          f"{args.task}, {args.episodes} episodes x {args.horizon} steps per loop\n")
+          f"{args.task}, {len(episodes)} episodes, {total_steps} steps per loop "
+          f"({'the eval' if trace else 'random'}'s actions)\n")
     print("| row | ms/step | × plain |")
     print("|---|---:|---:|")
     base = ms["plain robosuite"]
@@ -133,10 +170,16 @@ def main():
     for k in parts:
         print(f"| &nbsp;&nbsp;{k} | {ms[k]:.2f} | {ms[k] / base:.2f} |")
     if eval_row:
-        rest = eval_row["ms_per_step"] - ms["our worker"] - eval_row["policy_ms"]
-        print(f"| dtpipe eval, 1 worker | {eval_row['ms_per_step']:.2f} | {eval_row['ms_per_step'] / base:.2f} |")
-        print(f"| &nbsp;&nbsp;policy | {eval_row['policy_ms']:.2f} | {eval_row['policy_ms'] / base:.2f} |")
-        print(f"| &nbsp;&nbsp;rest: pipe, Rust decode, wait | {rest:.2f} | {rest / base:.2f} |")
+        served = eval_row["served_ms"]
+        rest = eval_row["ms_per_step"] - sum(served.values()) - eval_row["policy_ms"]
+        rows = [("dtpipe eval, 1 worker", eval_row["ms_per_step"], ""),
+                ("served worker: reset", served["reset"], "&nbsp;&nbsp;"),
+                ("served worker: info", served["info"], "&nbsp;&nbsp;"),
+                ("served worker: step", served["step"], "&nbsp;&nbsp;"),
+                ("policy", eval_row["policy_ms"], "&nbsp;&nbsp;"),
+                ("rest: pipe, framing, JSON, Rust threads, wait", rest, "&nbsp;&nbsp;")]
+        for name, v, indent in rows:
+            print(f"| {indent}{name} | {v:.2f} | {v / base:.2f} |")
     if args.json:
         print(json.dumps({"cpu": cpu_name(), "ms": ms, "eval": eval_row}))
 

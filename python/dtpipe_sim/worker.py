@@ -7,6 +7,11 @@ schemas/env-protocol.md; this module is its reference implementation.
 stdout carries frames only. robosuite and MuJoCo print and log freely, so the frame
 stream gets a private duplicate of fd 1 and fd 1 itself (and sys.stdout) is pointed at
 stderr before robosuite is imported.
+
+For measurements only: with `DTPIPE_SIM_TRACE=DIR` set, the worker records every request it
+serves successfully (the op, the seconds its handler took, a reset's seed, a step's action) and
+writes them to `DIR/trace-<pid>.json` when it stops, so a benchmark can replay an evaluation's
+exact episodes and tell the simulator's time from the bridge's (python/bench/step_breakdown.py).
 """
 
 import json
@@ -103,7 +108,9 @@ def _float_list(value, name, length=None):
 class SimWorker:
     """Holds one robosuite env and serves the protocol's ops on it."""
 
-    def __init__(self):
+    def __init__(self, trace=False):
+        # The requests served, when tracing (see the module docstring).
+        self.trace = [] if trace else None
         self.env = None
         self.env_args = None
         self.task = None
@@ -456,9 +463,16 @@ class SimWorker:
         try:
             started = time.perf_counter()
             result = handler(req)
+            elapsed = time.perf_counter() - started
             if req.get("timing") is True:
                 # What the op itself cost inside Python, so a client can tell it from the bridge's.
-                result["op_us"] = (time.perf_counter() - started) * 1e6
+                result["op_us"] = elapsed * 1e6
+            if self.trace is not None:
+                entry = {"op": op, "s": elapsed}
+                if op in ("reset", "step"):
+                    key = "seed" if op == "reset" else "action"
+                    entry[key] = req.get(key)
+                self.trace.append(entry)
         except RequestError as exc:
             return {"ok": False, "error": str(exc)}
         except Exception as exc:  # a failing env must not take the worker down
@@ -490,13 +504,21 @@ def main():
     sys.stdout = sys.stderr
     os.environ.setdefault("MUJOCO_GL", "disable")
     stream = FrameStream(sys.stdin.buffer, frames_out)
+    trace_dir = os.environ.get("DTPIPE_SIM_TRACE")
+    worker = SimWorker(trace=bool(trace_dir))
     try:
-        serve(stream, SimWorker())
+        serve(stream, worker)
     except (EOFError, OverflowError) as exc:
         print(f"dtpipe_sim.worker: {exc}", file=sys.stderr)
         sys.exit(2)
     except BrokenPipeError:
         sys.exit(0)
+    finally:
+        if trace_dir:
+            path = os.path.join(trace_dir, f"trace-{os.getpid()}.json")
+            with open(path + ".tmp", "w") as f:
+                json.dump(worker.trace, f)
+            os.replace(path + ".tmp", path)
     sys.exit(0)
 
 

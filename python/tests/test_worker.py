@@ -93,6 +93,25 @@ def test_eof_exits_zero_and_close_op_exits_zero():
     assert client.proc.wait(timeout=10) == 0
 
 
+def test_a_traced_worker_writes_the_requests_it_served(tmp_path):
+    import os
+
+    env = {**os.environ, "DTPIPE_SIM_TRACE": str(tmp_path)}
+    client = WorkerClient(env=env)
+    client.call("make", task="lift")
+    client.call("reset", seed=5)
+    action = [0.1, 0.0, -0.1, 0.0, 0.0, 0.0, -1.0]
+    client.call("step", action=action)
+    assert client.request("step", action=[0.0])["ok"] is False  # answered, not traced
+    assert client.close() == 0
+    (path,) = tmp_path.glob(f"trace-{client.proc.pid}.json")
+    trace = json.loads(path.read_text())
+    assert [e["op"] for e in trace] == ["make", "reset", "step"]
+    assert trace[1]["seed"] == 5 and trace[2]["action"] == action
+    assert all(e["s"] >= 0 for e in trace)
+    assert trace[0]["s"] > trace[2]["s"]  # building the env outlasts one step
+
+
 def test_truncated_frame_exits_two():
     client = WorkerClient()
     client.proc.stdin.write(struct.pack("<I", 100) + b'{"op":')
