@@ -3,7 +3,8 @@ tract runtime's `act` latency (`cargo bench -p dtpipe-runtime --bench latency`).
 
 Each model runs on full windows (seq = K, nothing padded: an episode past its first K steps) with
 random observations, previous actions in [-1, 1] and returns-to-go around 100, the inputs the
-runtime builds for `act` / `act_batch`. One timed call is one `session.run` of every output.
+runtime builds for `act` / `act_batch`. One timed call is one `session.run` of the outputs a
+step needs: the act outputs (`*_last`, policy format 3), or every output of a format 2 file.
 
     python ort_latency.py MODEL.onnx [MODEL.onnx ...] [--batch 1 8] [--threads 1 2]
         [--iters 200] [--warmup 20] [--json]
@@ -51,12 +52,13 @@ def bench(path, batch, threads, iters, warmup):
     sess = session(path, threads)
     rng = np.random.default_rng(0)
     k, inputs = feeds(sess, batch, rng)
+    wanted = [o.name for o in sess.get_outputs() if o.name.endswith("_last")] or None
     for _ in range(warmup):
-        sess.run(None, inputs)
+        sess.run(wanted, inputs)
     times = []
     for _ in range(iters):
         t0 = time.perf_counter()
-        sess.run(None, inputs)
+        sess.run(wanted, inputs)
         times.append(time.perf_counter() - t0)
     times = np.array(times) * 1e3
     return k, float(np.median(times)), float(times.min()), float(np.percentile(times, 90))
