@@ -524,21 +524,27 @@ fn uneven_windows(b: usize, seq: usize, s: usize, a: usize) -> ForwardInput {
     }
 }
 
+/// One policy file loaded twice: choosing actions from its act outputs, and reading them from
+/// its per-position outputs.
+fn both_ways(head: &str, k: usize) -> (Policy, Policy) {
+    let bytes = common::bytes(head, k);
+    let with = |last_outputs| {
+        Policy::from_bytes_with(
+            &bytes,
+            PolicyOptions {
+                last_outputs,
+                ..PolicyOptions::default()
+            },
+        )
+        .unwrap()
+    };
+    (with(true), with(false))
+}
+
 #[test]
 fn act_outputs_are_the_per_position_outputs_at_each_windows_last_valid_token() {
     for head in ["gmm", "gaussian", "deterministic"] {
-        let bytes = common::bytes(head, 4);
-        let with = |last_outputs| {
-            Policy::from_bytes_with(
-                &bytes,
-                PolicyOptions {
-                    last_outputs,
-                    ..PolicyOptions::default()
-                },
-            )
-            .unwrap()
-        };
-        let (graph, read) = (with(true), with(false));
+        let (graph, read) = both_ways(head, 4);
         assert!(graph.uses_last_outputs() && !read.uses_last_outputs());
         let (s, a) = (graph.meta().obs_dim, graph.meta().action_dim);
         // Full windows (the fixed-shape plan) and shorter ones (the symbolic plan).
@@ -575,18 +581,7 @@ fn act_outputs_are_the_per_position_outputs_at_each_windows_last_valid_token() {
 
 #[test]
 fn act_outputs_choose_the_actions_that_reading_every_position_chooses() {
-    let bytes = common::bytes("gmm", 3);
-    let with = |last_outputs| {
-        Policy::from_bytes_with(
-            &bytes,
-            PolicyOptions {
-                last_outputs,
-                ..PolicyOptions::default()
-            },
-        )
-        .unwrap()
-    };
-    let (graph, read) = (with(true), with(false));
+    let (graph, read) = both_ways("gmm", 3);
     for selection in [ActionSelection::Mode, ActionSelection::Sample] {
         let opts = |seed| EpisodeOptions {
             selection,
@@ -621,14 +616,7 @@ fn a_format_2_file_without_act_outputs_runs_the_same() {
     let old = Policy::from_bytes(&model.encode_to_vec()).expect("a format 2 file loads");
     assert_eq!(old.meta().format_version, 2);
     assert!(!old.uses_last_outputs());
-    let read = Policy::from_bytes_with(
-        &common::bytes("gmm", 3),
-        PolicyOptions {
-            last_outputs: false,
-            ..PolicyOptions::default()
-        },
-    )
-    .unwrap();
+    let (_, read) = both_ways("gmm", 3);
     let mut x = old.episode(sample(7)).unwrap();
     let mut y = read.episode(sample(7)).unwrap();
     for t in 0..5 {
