@@ -2,7 +2,8 @@
 //! experiment (two collected Lift sources, BC and DT-3 on the `tiny` preset, a two-point
 //! learning curve, three final checkpoints, a two-target sweep) run once straight through, and
 //! once interrupted by Ctrl-C and run again: the rerun skips what was finished and the results
-//! equal the straight run's.
+//! equal the straight run's. Then the work directory goes (a fresh checkout): the committed
+//! results stand for the finished runs, and a new row collects only the data it needs.
 
 mod common;
 
@@ -211,4 +212,40 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
     // A third run finds everything done and changes nothing.
     let third = ok(experiment(&file).output().unwrap());
     assert!(!third.contains("run      "), "{third}");
+    let b = results(&broken);
+
+    // A fresh checkout: the work directory is gone, the committed results stay. Nothing is run
+    // again and the table is the same.
+    std::fs::rename(broken.join("work"), tmp.path().join("gone")).unwrap();
+    let fresh = ok(experiment(&file).output().unwrap());
+    assert!(
+        !fresh.contains("run      ") && fresh.contains("recorded bc-s0-"),
+        "{fresh}"
+    );
+    assert_eq!(results(&broken), b);
+
+    // A new row: only its data is collected again (ph, not mg), the recorded rows stay.
+    let mut text = std::fs::read_to_string(&file).unwrap();
+    text.push_str("\n[[method]]\nname = \"BC (PH only)\"\nmethod = \"bc\"\ndata = [\"ph\"]\n");
+    std::fs::write(&file, text).unwrap();
+    let plan = ok(experiment(&file).arg("--dry-run").output().unwrap());
+    assert!(
+        plan.contains("unneeded      dtpipe collect --task lift --tier mg")
+            && plan.contains("todo")
+            && plan.contains("recorded      dt-3-s0-"),
+        "{plan}"
+    );
+    let grown = ok(experiment(&file).output().unwrap());
+    assert!(
+        grown.contains("run      collect  ph")
+            && !grown.contains("collect  mg")
+            && grown.contains("run      train    bc-ph-only-s0-"),
+        "{grown}"
+    );
+    let c = results(&broken);
+    assert_eq!(c["methods"][0], b["methods"][0]);
+    assert_eq!(c["methods"][1], b["methods"][1]);
+    assert_eq!(c["sweep"], b["sweep"]);
+    assert_eq!(c["methods"][2]["selected"]["episodes"], 2, "{c:#}");
+    assert_eq!(c["complete"], true);
 }

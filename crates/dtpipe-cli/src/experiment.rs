@@ -24,6 +24,11 @@ pub struct Args {
     /// `dtpipe experiment` of the same file runs).
     #[arg(long, conflicts_with = "dry_run")]
     report_only: bool,
+    /// Run again what the results directory's results.json records as finished (by default a
+    /// run recorded there with the same name and settings is not run again, so a fresh
+    /// checkout continues a grid from its committed results).
+    #[arg(long)]
+    ignore_recorded: bool,
     /// Work directory for stage outputs [default: the file's `work`, else
     /// out/experiments/<name>].
     #[arg(long)]
@@ -100,6 +105,7 @@ pub fn run(args: Args) -> Result<()> {
     let opts = RunOptions {
         dry_run: args.dry_run,
         report_only: args.report_only,
+        ignore_recorded: args.ignore_recorded,
         command: format!("dtpipe experiment {}", args.file.display()),
     };
     let mut log = |line: &str| eprintln!("{line}");

@@ -13,11 +13,13 @@
 
 pub mod plan;
 pub mod plot;
+pub mod record;
 pub mod results;
 pub mod runner;
 pub mod spec;
 
 pub use plan::{Plan, RunPlan};
+pub use record::Recorded;
 pub use results::ExperimentResults;
 pub use runner::{Executor, RunOptions, run};
 pub use spec::Experiment;

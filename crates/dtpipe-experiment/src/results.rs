@@ -13,6 +13,7 @@ use dtpipe_eval::stats::{Z95, wilson_interval};
 use serde::{Deserialize, Serialize};
 
 use crate::plan::{Plan, RunPlan};
+use crate::record::{Recorded, settings_json, sweep_settings_json};
 use crate::runner::{
     Timings, TrainState, curve_points, final_checkpoints, read_report, train_state,
 };
@@ -122,6 +123,9 @@ pub struct SweepResult {
     pub run: String,
     pub step: u64,
     pub rows: Vec<SweepRow>,
+    /// The sweep's targets, episodes, horizon and seed (a record stands only for the same).
+    #[serde(default)]
+    pub settings: serde_json::Value,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -197,30 +201,44 @@ fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedRes
     ))
 }
 
-/// Reads what is finished of `plan` into one table.
-pub fn gather(plan: &Plan, timings: &Timings) -> Result<ExperimentResults> {
+/// Whether a run's result holds everything the plan asks of it.
+fn finished(plan: &Plan, seed: &SeedResult) -> bool {
+    seed.trained
+        && seed.final_of("best rollout").is_some()
+        && (!plan.experiment.eval.all_checkpoints || seed.final_of("last").is_some())
+}
+
+/// Reads what is finished of `plan` into one table: from the work directory, and for what it
+/// does not hold (a fresh checkout), from the record of an earlier results file.
+pub fn gather(plan: &Plan, timings: &Timings, recorded: &Recorded) -> Result<ExperimentResults> {
     let e = &plan.experiment;
     let mut sources = Vec::new();
     for s in &plan.sources {
+        let file = s
+            .collect
+            .as_ref()
+            .map(|inv| inv.display())
+            .unwrap_or_else(|| s.file.display().to_string());
         // The counts of the first dataset that holds the source.
-        let Some(d) = plan.datasets.iter().find(|d| d.tags.contains(&s.tag)) else {
-            continue;
+        let manifest = plan.datasets.iter().find(|d| {
+            d.tags.contains(&s.tag) && d.dir.join(dtpipe_dataset::MANIFEST_FILE).exists()
+        });
+        let counts = match manifest {
+            Some(d) => dtpipe_dataset::Manifest::load(&d.dir)?
+                .counts_per_source
+                .get(&s.tag)
+                .map(|c| (c.episodes, c.successful_episodes, c.steps)),
+            None => recorded
+                .source(&s.tag, &file)
+                .map(|r| (r.episodes, r.successful, r.steps)),
         };
-        if !d.dir.join(dtpipe_dataset::MANIFEST_FILE).exists() {
-            continue;
-        }
-        let manifest = dtpipe_dataset::Manifest::load(&d.dir)?;
-        if let Some(c) = manifest.counts_per_source.get(&s.tag) {
+        if let Some((episodes, successful, steps)) = counts {
             sources.push(SourceResult {
                 tag: s.tag.clone(),
-                file: s
-                    .collect
-                    .as_ref()
-                    .map(|inv| inv.display())
-                    .unwrap_or_else(|| s.file.display().to_string()),
-                episodes: c.episodes,
-                successful: c.successful_episodes,
-                steps: c.steps,
+                file,
+                episodes,
+                successful,
+                steps,
             });
         }
     }
@@ -230,9 +248,14 @@ pub fn gather(plan: &Plan, timings: &Timings) -> Result<ExperimentResults> {
     for spec in &e.method {
         let mut row: Option<MethodResult> = None;
         for run in plan.runs.iter().filter(|r| r.method == spec.name) {
-            let (seed, wall) = seed_result(plan, run, timings)?;
+            let (mut seed, mut wall) = seed_result(plan, run, timings)?;
+            if !finished(plan, &seed)
+                && let Some((record, recorded_wall)) = recorded.run(plan, run)
+            {
+                (seed, wall) = (record.clone(), recorded_wall);
+            }
             wall_s.insert(run.name.clone(), wall);
-            complete &= seed.final_of("best rollout").is_some();
+            complete &= finished(plan, &seed);
             row.get_or_insert_with(|| MethodResult {
                 name: spec.name.clone(),
                 paper: spec.paper,
@@ -260,17 +283,13 @@ pub fn gather(plan: &Plan, timings: &Timings) -> Result<ExperimentResults> {
             m.selected_seeds = chosen.len();
         }
     }
+    let (curve, eval) = settings_json(plan);
     let mut results = ExperimentResults {
         name: e.name.clone(),
         description: e.description.clone(),
         sources,
-        curve: serde_json::to_value(serde_json::json!({
-            "every": e.curve.every, "episodes": e.curve.episodes, "seed": e.curve.seed,
-        }))?,
-        eval: serde_json::json!({
-            "episodes": e.eval.episodes, "seed": e.eval.seed, "horizon": e.eval.horizon,
-            "target_rtg": e.eval.target_rtg,
-        }),
+        curve,
+        eval,
         methods,
         sweep: None,
         complete,
@@ -296,9 +315,13 @@ pub fn gather(plan: &Plan, timings: &Timings) -> Result<ExperimentResults> {
                             mean_return: r.mean_return,
                         })
                         .collect(),
+                    settings: sweep_settings_json(plan),
                 });
             }
-            None => results.complete = false,
+            None => match recorded.sweep(plan, run, step) {
+                Some(record) => results.sweep = Some(record.clone()),
+                None => results.complete = false,
+            },
         }
     }
     Ok(results)
@@ -582,10 +605,21 @@ fn measured_rate(plan: &Plan, run: &RunPlan) -> Result<Option<f64>> {
 
 /// The dry run: every stage, whether it is done, and the CPU time of what is left, from rates
 /// measured by this experiment's finished stages where there are any.
-pub fn estimate(plan: &Plan, _timings: &Timings) -> Result<Vec<String>> {
+pub fn estimate(plan: &Plan, _timings: &Timings, recorded: &Recorded) -> Result<Vec<String>> {
     let e = &plan.experiment;
     let mut lines = Vec::new();
     let mut total = 0.0;
+    // Data is needed only by runs the record does not hold.
+    let pending: Vec<&RunPlan> = plan
+        .runs
+        .iter()
+        .filter(|r| recorded.run(plan, r).is_none())
+        .collect();
+    let needed = |tag: &str| {
+        pending
+            .iter()
+            .any(|r| plan.datasets[r.dataset].tags.iter().any(|t| t == tag))
+    };
     // env steps/s: the mean over the reports already written, else a 2-worker guess.
     let mut env_rates = Vec::new();
     for run in &plan.runs {
@@ -605,6 +639,10 @@ pub fn estimate(plan: &Plan, _timings: &Timings) -> Result<Vec<String>> {
     };
     for s in &plan.sources {
         match &s.collect {
+            Some(inv) if !s.file.exists() && !needed(&s.tag) => lines.push(format!(
+                "unneeded      {} (its runs are recorded)",
+                inv.display()
+            )),
             Some(inv) if !s.file.exists() => {
                 let c = e
                     .data
@@ -625,12 +663,26 @@ pub fn estimate(plan: &Plan, _timings: &Timings) -> Result<Vec<String>> {
             None => lines.push(format!("given         {}", s.file.display())),
         }
     }
-    for d in &plan.datasets {
-        let state = if d.dir.exists() { "done" } else { "todo" };
+    for (i, d) in plan.datasets.iter().enumerate() {
+        let state = if d.dir.exists() {
+            "done"
+        } else if pending.iter().any(|r| r.dataset == i) {
+            "todo"
+        } else {
+            "unneeded"
+        };
         lines.push(format!("{state}  {:>6}  {}", "", d.invocation.display()));
     }
     let eval_secs = |episodes: usize| episodes as f64 * e.eval.horizon as f64 * 0.7 / env_rate;
     for run in &plan.runs {
+        if recorded.run(plan, run).is_some() {
+            lines.push(format!(
+                "recorded      {} ({})",
+                run.name,
+                recorded.describe()
+            ));
+            continue;
+        }
         let batch = run
             .flags
             .get("batch")

@@ -3,7 +3,7 @@
 //! resuming a training that was interrupted. A stage's output appears only once complete (every
 //! stage writes under a temporary name), so "its output exists" is "it is done".
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -12,6 +12,7 @@ use dtpipe_core::{RunConfig, checkpoint_path, kept_checkpoint};
 use dtpipe_eval::report::Report;
 
 use crate::plan::{EvalSettings, Invocation, Plan, RunPlan};
+use crate::record::Recorded;
 use crate::results::{self, ExperimentResults};
 
 /// Runs one stage's `dtpipe` command line.
@@ -28,6 +29,9 @@ pub struct RunOptions {
     /// Run nothing; write the results directory from what is finished (e.g. while another
     /// invocation is still running the grid).
     pub report_only: bool,
+    /// Do not take finished runs from the results directory's `results.json`: run every stage
+    /// the work directory lacks, and replace the record.
+    pub ignore_recorded: bool,
     /// The command line that runs the experiment, for the results' header.
     pub command: String,
 }
@@ -208,17 +212,53 @@ struct Runner<'a> {
     plan: &'a Plan,
     exec: &'a mut dyn Executor,
     timings: Timings,
+    recorded: &'a Recorded,
+    /// Stage outputs already found or made in this invocation (shared data is said once).
+    ready: BTreeSet<PathBuf>,
     log: &'a mut dyn FnMut(&str),
 }
 
 impl Runner<'_> {
     /// Runs `invocation` unless `output` exists; `Ok(false)` when interrupted.
     fn stage(&mut self, what: &str, output: &Path, invocation: &Invocation) -> Result<bool> {
-        if output.exists() {
-            (self.log)(&format!("done     {what}"));
+        if self.ready.contains(output) {
             return Ok(true);
         }
-        self.execute(what, output, invocation)
+        let done = if output.exists() {
+            (self.log)(&format!("done     {what}"));
+            true
+        } else {
+            self.execute(what, output, invocation)?
+        };
+        if done {
+            self.ready.insert(output.to_path_buf());
+        }
+        Ok(done)
+    }
+
+    /// The data a dataset is made of, then the dataset; `Ok(false)` when interrupted.
+    fn dataset(&mut self, index: usize) -> Result<bool> {
+        let plan = self.plan;
+        let d = &plan.datasets[index];
+        for s in plan.sources.iter().filter(|s| d.tags.contains(&s.tag)) {
+            if let Some(inv) = &s.collect {
+                if !self.stage(&format!("collect  {}", s.tag), &s.file, inv)? {
+                    return Ok(false);
+                }
+            } else if !s.file.exists() {
+                bail!("data `{}`: {} does not exist", s.tag, s.file.display());
+            }
+        }
+        let manifest = d.dir.join(dtpipe_dataset::MANIFEST_FILE);
+        if d.dir.exists() && !manifest.exists() {
+            bail!(
+                "{} exists but holds no manifest: not a dataset this experiment wrote; move it \
+                 away",
+                d.dir.display()
+            );
+        }
+        let what = format!("preprocess {}", d.tags.join("+"));
+        self.stage(&what, &d.dir, &d.invocation)
     }
 
     fn execute(&mut self, what: &str, output: &Path, invocation: &Invocation) -> Result<bool> {
@@ -304,29 +344,6 @@ impl Runner<'_> {
 
     fn all(&mut self) -> Result<bool> {
         let plan = self.plan;
-        for s in &plan.sources {
-            if let Some(inv) = &s.collect {
-                if !self.stage(&format!("collect  {}", s.tag), &s.file, inv)? {
-                    return Ok(false);
-                }
-            } else if !s.file.exists() {
-                bail!("data `{}`: {} does not exist", s.tag, s.file.display());
-            }
-        }
-        for d in &plan.datasets {
-            let manifest = d.dir.join(dtpipe_dataset::MANIFEST_FILE);
-            if d.dir.exists() && !manifest.exists() {
-                bail!(
-                    "{} exists but holds no manifest: not a dataset this experiment wrote; \
-                     move it away",
-                    d.dir.display()
-                );
-            }
-            let what = format!("preprocess {}", d.tags.join("+"));
-            if !self.stage(&what, &d.dir, &d.invocation)? {
-                return Ok(false);
-            }
-        }
         let curve = plan.curve_settings();
         let fin = plan.final_settings();
         for (i, run) in plan.runs.iter().enumerate() {
@@ -337,7 +354,15 @@ impl Runner<'_> {
                 run.method,
                 run.seed
             ));
-            if !self.train(run)? {
+            if self.recorded.run(plan, run).is_some() {
+                (self.log)(&format!(
+                    "recorded {} (trained and evaluated: {})",
+                    run.name,
+                    self.recorded.describe()
+                ));
+                continue;
+            }
+            if !self.dataset(run.dataset)? || !self.train(run)? {
                 return Ok(false);
             }
             for step in plan.curve_steps(run) {
@@ -356,8 +381,28 @@ impl Runner<'_> {
             }
         }
         if let Some(sweep) = plan.sweep_settings() {
-            let partial = results::gather(plan, &self.timings)?;
+            let partial = results::gather(plan, &self.timings, self.recorded)?;
             if let Some((run, step)) = results::sweep_choice(plan, &partial) {
+                let live = read_report(&plan.report_path(run, step, &sweep))?.is_some();
+                if !live && self.recorded.sweep(plan, run, step).is_some() {
+                    (self.log)(&format!(
+                        "recorded sweep {} step {step} ({})",
+                        run.name,
+                        self.recorded.describe()
+                    ));
+                    return Ok(true);
+                }
+                if train_state(run)? != TrainState::Done {
+                    // Its record stands for the table, but the sweep needs its checkpoint.
+                    (self.log)(&format!(
+                        "the sweep needs {}'s checkpoint at step {step}, which only its record \
+                         names: training it again",
+                        run.name
+                    ));
+                    if !self.dataset(run.dataset)? || !self.train(run)? {
+                        return Ok(false);
+                    }
+                }
                 let checkpoint = name_of(plan, run, step, Some("best"));
                 if !self.evaluate(run, step, &checkpoint, &sweep, "sweep   ")? {
                     return Ok(false);
@@ -379,14 +424,25 @@ pub fn run(
     std::fs::create_dir_all(&plan.work)
         .with_context(|| format!("cannot create {}", plan.work.display()))?;
     let timings = Timings::load(&plan.work)?;
+    let recorded = if opts.ignore_recorded {
+        Recorded::none()
+    } else {
+        Recorded::load(plan)?
+    };
+    if let Some(why) = &recorded.unused_because {
+        log(&format!(
+            "not using the record in {}: {why}; its runs are run again",
+            recorded.describe()
+        ));
+    }
     if opts.dry_run {
-        for line in crate::results::estimate(plan, &timings)? {
+        for line in crate::results::estimate(plan, &timings, &recorded)? {
             log(&line);
         }
         return Ok((Outcome::Planned, None));
     }
     if opts.report_only {
-        let results = results::gather(plan, &timings)?;
+        let results = results::gather(plan, &timings, &recorded)?;
         results.write(plan, &plan.experiment.results_dir(), &opts.command)?;
         return Ok((Outcome::Complete, Some(results)));
     }
@@ -394,10 +450,12 @@ pub fn run(
         plan,
         exec,
         timings,
+        recorded: &recorded,
+        ready: BTreeSet::new(),
         log,
     };
     let finished = runner.all()?;
-    let results = results::gather(plan, &runner.timings)?;
+    let results = results::gather(plan, &runner.timings, &recorded)?;
     results.write(plan, &plan.experiment.results_dir(), &opts.command)?;
     Ok((
         if finished {

@@ -1,0 +1,140 @@
+//! The committed `results/<name>/results.json` as a record of finished runs. The work directory
+//! (collected data, datasets, checkpoints, reports) is large and not committed; a fresh checkout
+//! has only the results. A run whose record is complete there is not trained or evaluated
+//! again, and data only runs still to do need is collected again: a grid finished over several
+//! machines keeps what each one finished, as long as its results were committed.
+//!
+//! A record stands for a run when its name matches (the name carries the hash of the run's
+//! data, flags and seed), the experiment's curve and eval settings are the same, and it holds
+//! every curve point and final evaluation the plan asks for. A code change that changes outcomes
+//! under the same settings is not seen: `--ignore-recorded` runs everything again.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use serde_json::Value;
+
+use crate::plan::{Plan, RunPlan};
+use crate::results::{ExperimentResults, SeedResult, SourceResult, SweepResult};
+
+/// What an earlier results file of the same experiment holds, when its settings still apply.
+#[derive(Debug, Default)]
+pub struct Recorded {
+    results: Option<ExperimentResults>,
+    /// The file read, for log lines.
+    pub path: Option<PathBuf>,
+    /// Why a file that exists is not used (settings changed).
+    pub unused_because: Option<String>,
+}
+
+/// The curve and eval settings as the results file writes them; a record made under others
+/// does not stand for this plan's runs.
+pub fn settings_json(plan: &Plan) -> (Value, Value) {
+    let e = &plan.experiment;
+    (
+        serde_json::json!({
+            "every": e.curve.every, "episodes": e.curve.episodes, "seed": e.curve.seed,
+        }),
+        serde_json::json!({
+            "episodes": e.eval.episodes, "seed": e.eval.seed, "horizon": e.eval.horizon,
+            "target_rtg": e.eval.target_rtg,
+        }),
+    )
+}
+
+/// The sweep's settings as its record keeps them.
+pub fn sweep_settings_json(plan: &Plan) -> Value {
+    match &plan.experiment.sweep {
+        Some(s) => serde_json::json!({
+            "targets": s.targets, "episodes": s.episodes, "horizon": plan.experiment.eval.horizon,
+            "seed": plan.experiment.eval.seed,
+        }),
+        None => Value::Null,
+    }
+}
+
+impl Recorded {
+    /// No record (`--ignore-recorded`, or tests).
+    pub fn none() -> Self {
+        Self::default()
+    }
+
+    /// `<results dir>/results.json` if there is one. A file that does not parse is an error
+    /// (it is committed work: it is not overwritten silently).
+    pub fn load(plan: &Plan) -> Result<Self> {
+        let path = plan.experiment.results_dir().join("results.json");
+        if !path.exists() {
+            return Ok(Self::none());
+        }
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let results: ExperimentResults = serde_json::from_str(&text).with_context(|| {
+            format!(
+                "{} is not a results file this dtpipe reads; move it away, or pass \
+                 --ignore-recorded to run every stage again and replace it",
+                path.display()
+            )
+        })?;
+        let (curve, eval) = settings_json(plan);
+        let unused_because = if results.name != plan.experiment.name {
+            Some(format!("it is experiment `{}`'s", results.name))
+        } else if results.curve != curve || results.eval != eval {
+            Some("its curve or eval settings differ from the file's".to_string())
+        } else {
+            None
+        };
+        Ok(Self {
+            results: unused_because.is_none().then_some(results),
+            path: Some(path),
+            unused_because,
+        })
+    }
+
+    /// The run's record, when it holds everything the plan asks of the run.
+    pub fn run(&self, plan: &Plan, run: &RunPlan) -> Option<(&SeedResult, [f64; 2])> {
+        let results = self.results.as_ref()?;
+        let seed = results
+            .methods
+            .iter()
+            .flat_map(|m| &m.seeds)
+            .find(|s| s.run == run.name)?;
+        let curve: Vec<u64> = seed.curve.iter().map(|p| p.step).collect();
+        let finished = seed.trained
+            && seed.steps == run.steps
+            && curve == plan.curve_steps(run)
+            && seed.final_of("best rollout").is_some()
+            && (!plan.experiment.eval.all_checkpoints || seed.final_of("last").is_some());
+        finished.then(|| {
+            let wall = results.wall_s.get(&run.name).copied().unwrap_or([0.0; 2]);
+            (seed, wall)
+        })
+    }
+
+    /// A source's counts, when recorded for the same collect line (or given file).
+    pub fn source(&self, tag: &str, file: &str) -> Option<&SourceResult> {
+        self.results
+            .as_ref()?
+            .sources
+            .iter()
+            .find(|s| s.tag == tag && s.file == file)
+    }
+
+    /// The sweep's record, when it is of this run and step under the same sweep settings.
+    pub fn sweep(&self, plan: &Plan, run: &RunPlan, step: u64) -> Option<&SweepResult> {
+        self.results
+            .as_ref()?
+            .sweep
+            .as_ref()
+            .filter(|s| s.run == run.name && s.step == step)
+            .filter(|s| s.settings == sweep_settings_json(plan))
+    }
+
+    /// Where the record came from, for log lines.
+    pub fn describe(&self) -> String {
+        self.path
+            .as_deref()
+            .map(Path::display)
+            .map(|p| p.to_string())
+            .unwrap_or_else(|| "no record".into())
+    }
+}
