@@ -138,3 +138,136 @@ impl Recorded {
             .unwrap_or_else(|| "no record".into())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::results::{CurvePoint, Evaluated, Rate, gather};
+    use crate::runner::Timings;
+    use crate::spec::Experiment;
+
+    fn plan(dir: &Path, eval_episodes: usize) -> Plan {
+        let text = format!(
+            r#"
+name = "t"
+work = "{work}"
+results = "{results}"
+[[data]]
+tag = "ph"
+collect = {{ task = "lift", tier = "ph", episodes = 4 }}
+[train]
+preset = "tiny"
+steps = 40
+[[method]]
+name = "BC"
+method = "bc"
+[[method]]
+name = "DT-3"
+context = 3
+[curve]
+every = 20
+episodes = 2
+seed = 1
+[eval]
+episodes = {eval_episodes}
+seed = 2
+"#,
+            work = dir.join("work").display(),
+            results = dir.join("results").display(),
+        );
+        let e: Experiment = toml::from_str(&text).unwrap();
+        e.validate().unwrap();
+        Plan::new(e).unwrap()
+    }
+
+    /// The table of `plan` with its first run finished (as a results file records it).
+    fn with_first_run_finished(plan: &Plan) -> ExperimentResults {
+        let mut r = gather(plan, &Timings::default(), &Recorded::none()).unwrap();
+        let seed = &mut r.methods[0].seeds[0];
+        seed.trained = true;
+        seed.curve = plan
+            .curve_steps(&plan.runs[0])
+            .into_iter()
+            .map(|step| CurvePoint {
+                step,
+                success: Rate::new(1, 2),
+                val_loss: None,
+            })
+            .collect();
+        seed.finals = ["best rollout", "last", "best validation"]
+            .map(|checkpoint| Evaluated {
+                checkpoint: checkpoint.into(),
+                step: 40,
+                success: Rate::new(2, 3),
+                mean_return: 1.0,
+            })
+            .into();
+        r
+    }
+
+    fn save(plan: &Plan, results: &ExperimentResults) {
+        let dir = plan.experiment.results_dir();
+        std::fs::create_dir_all(&dir).unwrap();
+        let text = serde_json::to_string(results).unwrap();
+        std::fs::write(dir.join("results.json"), text).unwrap();
+    }
+
+    #[test]
+    fn a_finished_run_is_recorded_and_the_table_reads_it_back() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = plan(tmp.path(), 3);
+        assert!(Recorded::load(&p).unwrap().path.is_none());
+        let finished = with_first_run_finished(&p);
+        save(&p, &finished);
+        let recorded = Recorded::load(&p).unwrap();
+        assert!(recorded.unused_because.is_none());
+        assert!(recorded.run(&p, &p.runs[0]).is_some());
+        assert!(recorded.run(&p, &p.runs[1]).is_none(), "not finished");
+        // With an empty work directory, the table is the record's.
+        let table = gather(&p, &Timings::default(), &recorded).unwrap();
+        assert_eq!(table.methods[0].seeds[0], finished.methods[0].seeds[0]);
+        assert_eq!(table.methods[0].selected, Some(Rate::new(2, 3)));
+        assert!(!table.complete);
+    }
+
+    #[test]
+    fn a_record_missing_a_curve_point_or_a_final_does_not_stand_for_its_run() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = plan(tmp.path(), 3);
+        let mut partial = with_first_run_finished(&p);
+        partial.methods[0].seeds[0].curve.pop();
+        save(&p, &partial);
+        assert!(Recorded::load(&p).unwrap().run(&p, &p.runs[0]).is_none());
+        let mut partial = with_first_run_finished(&p);
+        partial.methods[0].seeds[0].finals.remove(1);
+        save(&p, &partial);
+        assert!(Recorded::load(&p).unwrap().run(&p, &p.runs[0]).is_none());
+    }
+
+    #[test]
+    fn a_record_made_under_other_eval_settings_is_not_used() {
+        let tmp = tempfile::tempdir().unwrap();
+        save(
+            &plan(tmp.path(), 3),
+            &with_first_run_finished(&plan(tmp.path(), 3)),
+        );
+        let p = plan(tmp.path(), 200);
+        let recorded = Recorded::load(&p).unwrap();
+        assert!(recorded.unused_because.is_some());
+        assert!(recorded.run(&p, &p.runs[0]).is_none());
+    }
+
+    #[test]
+    fn a_results_file_that_does_not_parse_is_refused_with_its_path() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = plan(tmp.path(), 3);
+        let dir = p.experiment.results_dir();
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("results.json"), "{ not json").unwrap();
+        let e = format!("{:#}", Recorded::load(&p).unwrap_err());
+        assert!(
+            e.contains("results.json") && e.contains("--ignore-recorded"),
+            "{e}"
+        );
+    }
+}
