@@ -99,11 +99,9 @@ impl Recorded {
             .flat_map(|m| &m.seeds)
             .find(|s| s.run == run.name)?;
         let curve: Vec<u64> = seed.curve.iter().map(|p| p.step).collect();
-        let finished = seed.trained
+        let finished = crate::results::finished(plan, seed)
             && seed.steps == run.steps
-            && curve == plan.curve_steps(run)
-            && seed.final_of("best rollout").is_some()
-            && (!plan.experiment.eval.all_checkpoints || seed.final_of("last").is_some());
+            && curve == plan.curve_steps(run);
         finished.then(|| {
             let wall = results.wall_s.get(&run.name).copied().unwrap_or([0.0; 2]);
             (seed, wall)

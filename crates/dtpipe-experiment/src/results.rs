@@ -202,7 +202,7 @@ fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedRes
 }
 
 /// Whether a run's result holds everything the plan asks of it.
-fn finished(plan: &Plan, seed: &SeedResult) -> bool {
+pub(crate) fn finished(plan: &Plan, seed: &SeedResult) -> bool {
     seed.trained
         && seed.final_of("best rollout").is_some()
         && (!plan.experiment.eval.all_checkpoints || seed.final_of("last").is_some())
