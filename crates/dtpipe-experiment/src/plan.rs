@@ -203,7 +203,7 @@ impl Plan {
         let sources = experiment
             .data
             .iter()
-            .map(|d| source_plan(d, &work, experiment.workers))
+            .map(|d| source_plan(d, &experiment.collect_dir(), experiment.workers))
             .collect::<Result<Vec<_>>>()?;
 
         // Every method and seed: the merged flags; the datasets they need, with the union of
@@ -387,7 +387,7 @@ impl Plan {
     }
 }
 
-fn source_plan(d: &DataSource, work: &Path, workers: usize) -> Result<SourcePlan> {
+fn source_plan(d: &DataSource, collect_dir: &Path, workers: usize) -> Result<SourcePlan> {
     if let Some(path) = &d.path {
         // A given file is keyed by where it is, its size and its modification time: cheap, and
         // a replaced file makes a new dataset.
@@ -412,9 +412,7 @@ fn source_plan(d: &DataSource, work: &Path, workers: usize) -> Result<SourcePlan
     }
     let c = d.collect.as_ref().expect("validated: collect or path");
     let key = key_of(&serde_json::to_value(c).expect("a plain struct"));
-    let file = work
-        .join("collect")
-        .join(format!("{}-{}-{}-{key}.hdf5", d.tag, c.task, c.tier));
+    let file = collect_dir.join(format!("{}-{}-{}-{key}.hdf5", d.tag, c.task, c.tier));
     let mut inv = Invocation::new("collect")
         .flag("task", &c.task)
         .flag("tier", &c.tier);

@@ -19,7 +19,8 @@ pub struct Experiment {
     pub name: String,
     #[serde(default)]
     pub description: String,
-    /// Where stage outputs go (not committed) [default: out/experiments/<name>].
+    /// Where stage outputs go (not committed) [default: out/experiments/<name>, with collected
+    /// data shared across experiments in out/experiments/collect].
     pub work: Option<PathBuf>,
     /// Where the table and figures go (committed) [default: results/<name>].
     pub results: Option<PathBuf>,
@@ -153,6 +154,16 @@ impl Experiment {
         self.work
             .clone()
             .unwrap_or_else(|| Path::new("out/experiments").join(&self.name))
+    }
+
+    /// Where collected data goes. Its files are named by the hash of their collect settings, so
+    /// by default every experiment shares one directory: Lift-All's grid and its longer-schedule
+    /// rows collect the same demos once. An experiment with its own `work` keeps its data there.
+    pub fn collect_dir(&self) -> PathBuf {
+        match &self.work {
+            Some(work) => work.join("collect"),
+            None => Path::new("out/experiments/collect").to_path_buf(),
+        }
     }
 
     pub fn results_dir(&self) -> PathBuf {
@@ -314,6 +325,7 @@ seed = 2
         let spec = parse(TINY).unwrap();
         assert_eq!(spec.method[0].train["method"].as_str(), Some("bc"));
         assert_eq!(spec.work_dir(), Path::new("out/experiments/tiny"));
+        assert_eq!(spec.collect_dir(), Path::new("out/experiments/collect"));
         assert_eq!(spec.eval.horizon, 200);
     }
 
