@@ -256,6 +256,25 @@ seed = 2
     }
 
     #[test]
+    fn only_a_finished_training_has_a_train_wall_in_the_table() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = plan(tmp.path(), 3);
+        let mut r = with_first_run_finished(&p);
+        r.wall_s.insert(p.runs[0].name.clone(), [600.0, 60.0]);
+        // The second run was interrupted after 21 minutes of training.
+        r.wall_s.insert(p.runs[1].name.clone(), [1260.0, 0.0]);
+        let md = r.markdown(&p, "dtpipe experiment t.toml");
+        let row = |name: &str| {
+            md.lines()
+                .find(|l| l.starts_with(&format!("| {name} |")))
+                .unwrap()
+                .to_string()
+        };
+        assert!(row("BC").ends_with("| 10 min |"), "{}", row("BC"));
+        assert!(row("DT-3").ends_with("| – |"), "{}", row("DT-3"));
+    }
+
+    #[test]
     fn a_results_file_that_does_not_parse_is_refused_with_its_path() {
         let tmp = tempfile::tempdir().unwrap();
         let p = plan(tmp.path(), 3);

@@ -429,9 +429,11 @@ impl ExperimentResults {
                 flag_text(&m.flags, "warmup-steps").unwrap_or_else(|| "2000".into()),
                 flag_text(&m.flags, "preset").unwrap_or_else(|| "small".into()),
             );
+            // An unfinished training's wall is part of a run, not a run's cost.
             let walls: Vec<f64> = m
                 .seeds
                 .iter()
+                .filter(|s| s.trained)
                 .filter_map(|s| self.wall_s.get(&s.run).map(|w| w[0]))
                 .filter(|w| *w > 0.0)
                 .collect();
