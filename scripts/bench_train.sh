@@ -4,8 +4,8 @@
 #      scaled-dot-product attention in both; the
 #      bench venv of scripts/setup_bench_torch.sh), small and large, K = 3 and 20, batch 256,
 #      each at 1 and 2 intra-op threads, on random data, one after the other on this machine;
-#   2. the share of step time `dtpipe train` spends waiting for data, on a Lift-All-sized
-#      synthetic dataset (small, K = 20).
+#   2. a real `dtpipe train`'s samples/s and the share of step time it waits for data, on a
+#      Lift-All-sized synthetic dataset (small, K = 3 and 20, each thread count).
 # Prints Markdown tables, headed by the CPU. Usage: scripts/bench_train.sh [WORK_DIR]
 #   (STEPS=N, ROUNDS=N, THREADS="1 2", PRESETS="small large", TORCH=0 for the tch rows alone)
 set -euo pipefail
@@ -68,15 +68,12 @@ else:
     print("| preset | K | threads | tch s/step | tch samples/s | rounds |")
     print("|---|---:|---:|---:|---:|---:|")
 for (preset, k, t), fw in sorted(by.items(), key=lambda x: (x[0][0] != "small", x[0][1], x[0][2])):
-    if "tch" not in fw:
-        continue
-    if not torch_too:
-        a = min(r["s_per_step"] for r in fw["tch"])
-        print(f"| {preset} | {k} | {t} | {a:.3f} | {256 / a:.0f} | {len(fw['tch'])} |")
-        continue
-    if "pytorch-eager" not in fw:
+    if "tch" not in fw or (torch_too and "pytorch-eager" not in fw):
         continue
     a = min(r["s_per_step"] for r in fw["tch"])
+    if not torch_too:
+        print(f"| {preset} | {k} | {t} | {a:.3f} | {256 / a:.0f} | {len(fw['tch'])} |")
+        continue
     b = min(r["s_per_step"] for r in fw["pytorch-eager"])
     print(f"| {preset} | {k} | {t} | {a:.3f} | {b:.3f} | {256 / a:.0f} | {256 / b:.0f} | {a / b:.2f} | {len(fw['tch'])} |")
 PY

@@ -429,7 +429,7 @@ impl ExperimentResults {
                 flag_text(&m.flags, "warmup-steps").unwrap_or_else(|| "2000".into()),
                 flag_text(&m.flags, "preset").unwrap_or_else(|| "small".into()),
             );
-            // An unfinished training's wall is part of a run, not a run's cost.
+            // An interrupted training's wall so far is not what the run costs.
             let walls: Vec<f64> = m
                 .seeds
                 .iter()

@@ -139,6 +139,9 @@ pub struct SweepSpec {
     pub method: Option<String>,
 }
 
+/// Where experiments keep their stage outputs unless told otherwise (not committed).
+const WORK_ROOT: &str = "out/experiments";
+
 impl Experiment {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path)
@@ -153,7 +156,7 @@ impl Experiment {
     pub fn work_dir(&self) -> PathBuf {
         self.work
             .clone()
-            .unwrap_or_else(|| Path::new("out/experiments").join(&self.name))
+            .unwrap_or_else(|| Path::new(WORK_ROOT).join(&self.name))
     }
 
     /// Where collected data goes. Its files are named by the hash of their collect settings, so
@@ -162,7 +165,7 @@ impl Experiment {
     pub fn collect_dir(&self) -> PathBuf {
         match &self.work {
             Some(work) => work.join("collect"),
-            None => Path::new("out/experiments/collect").to_path_buf(),
+            None => Path::new(WORK_ROOT).join("collect"),
         }
     }
 
