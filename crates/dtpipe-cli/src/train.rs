@@ -1,5 +1,6 @@
 //! `dtpipe train`: flags (over an optional TOML file) → `dtpipe_train::train`.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -98,6 +99,11 @@ pub struct Args {
     /// filtered-bc: the fraction of training episodes kept, best returns first [default: 0.1].
     #[arg(long)]
     filter_top: Option<f64>,
+    /// Repeat every training window of these sources N times per epoch, e.g. `ph=10,mh=5`
+    /// (sources not named: once), to shift a mixed dataset towards its better sources; in
+    /// --config a table, `oversample = { ph = 10 }` [default: none].
+    #[arg(long, value_parser = parse_oversample_arg)]
+    oversample: Option<BTreeMap<String, u32>>,
     /// cpu, cuda or cuda:N [default: cpu].
     #[arg(long)]
     device: Option<String>,
@@ -156,6 +162,7 @@ struct FileArgs {
     shuffle_buffer: Option<usize>,
     #[serde(alias = "filter_top")]
     filter_top: Option<f64>,
+    oversample: Option<BTreeMap<String, u32>>,
     device: Option<String>,
     threads: Option<usize>,
 }
@@ -259,10 +266,20 @@ fn flag_of(key: &str) -> String {
     format!("--{}", key.replace('_', "-"))
 }
 
-/// A config value as a flag would spell it (`0.01`, `cosine`).
+fn parse_oversample_arg(text: &str) -> Result<BTreeMap<String, u32>, String> {
+    dtpipe_train::config::parse_oversample(text).map_err(|e| e.to_string())
+}
+
+/// A config value as a flag would spell it (`0.01`, `cosine`, `mh=5,ph=10`).
 fn json_text(v: &serde_json::Value) -> String {
     match v {
         serde_json::Value::String(s) => s.clone(),
+        serde_json::Value::Null => "none".into(),
+        serde_json::Value::Object(map) => map
+            .iter()
+            .map(|(k, v)| format!("{k}={}", json_text(v)))
+            .collect::<Vec<_>>()
+            .join(","),
         other => other.to_string(),
     }
 }
@@ -302,6 +319,11 @@ fn train_config(args: &Args, file: &FileArgs, base: &TrainConfig) -> TrainConfig
             .or(file.shuffle_buffer)
             .unwrap_or(b.shuffle_buffer),
         filter_top: args.filter_top.or(file.filter_top).unwrap_or(b.filter_top),
+        oversample: args
+            .oversample
+            .clone()
+            .or(file.oversample.clone())
+            .unwrap_or(b.oversample.clone()),
         ..b
     }
 }
@@ -585,6 +607,7 @@ mod tests {
             ("--keep-every", d.keep_every.to_string()),
             ("--shuffle-buffer", d.shuffle_buffer.to_string()),
             ("--filter-top", d.filter_top.to_string()),
+            ("--oversample", "none".to_string()),
         ] {
             let at = help
                 .find(&format!("{flag} <"))
@@ -600,6 +623,38 @@ mod tests {
                 "{flag}: {text}"
             );
         }
+    }
+
+    /// `--oversample ph=10,mh=5` and a config file's `oversample = { ph = 10 }` give the same
+    /// kind of map; the flag wins over the file; bad text names the flag's form.
+    #[test]
+    fn oversample_comes_from_the_flag_or_the_file() {
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: Args,
+        }
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("x.toml");
+        std::fs::write(&path, "oversample = { ph = 10, mh = 5 }\n").unwrap();
+        let file = read_file(&path).unwrap();
+        let none = Cli::try_parse_from(["x"]).unwrap().args;
+        let from_file = train_config(&none, &file, &TrainConfig::default());
+        assert_eq!(
+            from_file.oversample,
+            BTreeMap::from([("mh".into(), 5), ("ph".into(), 10)])
+        );
+        let flag = Cli::try_parse_from(["x", "--oversample", "ph=2"])
+            .unwrap()
+            .args;
+        let both = train_config(&flag, &file, &TrainConfig::default());
+        assert_eq!(both.oversample, BTreeMap::from([("ph".into(), 2)]));
+        let e = Cli::try_parse_from(["x", "--oversample", "ph"])
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("TAG=N"), "{e}");
     }
 
     #[test]

@@ -2,6 +2,8 @@
 //! so a run's `config.json` (see [`crate::run`]) rebuilds the model without the data; the
 //! trainer, the export and the runtime read these same types.
 
+use std::collections::BTreeMap;
+
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ContractError, bail};
@@ -349,6 +351,11 @@ pub struct TrainConfig {
     pub max_valid_windows: usize,
     /// filtered-bc: the fraction of training episodes kept, best returns first.
     pub filter_top: f64,
+    /// Per-source repeats: every training window of source `tag` is in each epoch this many
+    /// times (sources not named: once). Shifts the mixture towards the named sources without
+    /// dropping any window of the others; empty for the data as it is.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub oversample: BTreeMap<String, u32>,
 }
 
 impl Default for TrainConfig {
@@ -373,6 +380,7 @@ impl Default for TrainConfig {
             prefetch: 4,
             max_valid_windows: 8192,
             filter_top: 0.1,
+            oversample: BTreeMap::new(),
         }
     }
 }
@@ -394,6 +402,12 @@ impl TrainConfig {
         if self.prefetch == 0 {
             bail!("prefetch must be at least 1");
         }
+        if let Some((tag, _)) = self.oversample.iter().find(|(_, n)| **n == 0) {
+            bail!(
+                "oversample {tag}=0: repeats start at 1 (train on fewer sources by leaving them \
+                 out of the dataset)"
+            );
+        }
         Ok(())
     }
 
@@ -414,9 +428,59 @@ impl TrainConfig {
     }
 }
 
+/// `ph=10,mh=5` → {mh: 5, ph: 10}: the text form of [`TrainConfig::oversample`] (the
+/// `--oversample` flag and the config files).
+pub fn parse_oversample(text: &str) -> Result<BTreeMap<String, u32>> {
+    let mut out = BTreeMap::new();
+    for part in text.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let Some((tag, n)) = part.split_once('=') else {
+            bail!("oversample `{part}`: expected TAG=N (e.g. ph=10,mh=5)");
+        };
+        let tag = tag.trim();
+        let repeats: u32 = match n.trim().parse() {
+            Ok(r) if r >= 1 => r,
+            _ => bail!("oversample `{part}`: N must be a whole number of repeats, at least 1"),
+        };
+        if tag.is_empty() || out.insert(tag.to_owned(), repeats).is_some() {
+            bail!("oversample `{text}`: every source tag once, none empty");
+        }
+    }
+    Ok(out)
+}
+
+/// The inverse of [`parse_oversample`], tags in order (`mh=5,ph=10`); empty for none.
+pub fn oversample_text(oversample: &BTreeMap<String, u32>) -> String {
+    oversample
+        .iter()
+        .map(|(tag, n)| format!("{tag}={n}"))
+        .collect::<Vec<_>>()
+        .join(",")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn oversample_text_round_trips_and_bad_text_is_refused() {
+        let parsed = parse_oversample("ph=10, mh=5").unwrap();
+        assert_eq!(
+            parsed,
+            BTreeMap::from([("mh".into(), 5), ("ph".into(), 10)])
+        );
+        assert_eq!(oversample_text(&parsed), "mh=5,ph=10");
+        assert_eq!(parse_oversample(&oversample_text(&parsed)).unwrap(), parsed);
+        assert!(parse_oversample("").unwrap().is_empty());
+        for bad in ["ph", "ph=0", "ph=1.5", "ph=2,ph=3", "=2"] {
+            let e = parse_oversample(bad).unwrap_err().to_string();
+            assert!(e.contains("oversample"), "{bad}: {e}");
+        }
+        let config = TrainConfig {
+            oversample: BTreeMap::from([("mg".into(), 0)]),
+            ..TrainConfig::default()
+        };
+        assert!(config.validate().unwrap_err().to_string().contains("mg=0"));
+    }
 
     #[test]
     fn warmup_rises_linearly_then_holds() {

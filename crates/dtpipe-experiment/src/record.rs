@@ -274,6 +274,44 @@ seed = 2
         assert!(row("DT-3").ends_with("| – |"), "{}", row("DT-3"));
     }
 
+    /// The schedule column says how the learning rate moves and which sources are oversampled,
+    /// so rows that differ only there do not read alike.
+    #[test]
+    fn the_schedule_column_names_the_decay_and_the_oversampling() {
+        let tmp = tempfile::tempdir().unwrap();
+        let base = plan(tmp.path(), 3);
+        let mut e = base.experiment.clone();
+        let mut cosine = e.method[1].clone();
+        cosine.name = "DT-3, cosine".into();
+        cosine
+            .train
+            .insert("schedule".into(), toml::Value::String("cosine".into()));
+        cosine
+            .train
+            .insert("oversample".into(), toml::Value::String("ph=4".into()));
+        e.method.push(cosine);
+        let p = Plan::new(e).unwrap();
+        let md = gather(&p, &Timings::default(), &Recorded::none())
+            .unwrap()
+            .markdown(&p, "dtpipe experiment t.toml");
+        let row = |name: &str| {
+            md.lines()
+                .find(|l| l.starts_with(&format!("| {name} |")))
+                .unwrap()
+                .to_string()
+        };
+        assert!(
+            row("DT-3").contains("warmup 2000, constant, tiny |"),
+            "{}",
+            row("DT-3")
+        );
+        assert!(
+            row("DT-3, cosine").contains("warmup 2000, cosine, tiny, oversample ph=4 |"),
+            "{}",
+            row("DT-3, cosine")
+        );
+    }
+
     #[test]
     fn a_results_file_that_does_not_parse_is_refused_with_its_path() {
         let tmp = tempfile::tempdir().unwrap();

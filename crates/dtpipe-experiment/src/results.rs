@@ -422,13 +422,17 @@ impl ExperimentResults {
                     .map(|f| format!("{:.1}% (step {})", 100.0 * f.success.rate, f.step))
                     .unwrap_or_else(|| "–".into())
             };
-            let schedule = format!(
-                "{} steps, batch {}, warmup {}, {}",
+            let mut schedule = format!(
+                "{} steps, batch {}, warmup {}, {}, {}",
                 first.map_or(0, |s| s.steps),
                 flag_text(&m.flags, "batch").unwrap_or_else(|| "256".into()),
                 flag_text(&m.flags, "warmup-steps").unwrap_or_else(|| "2000".into()),
+                flag_text(&m.flags, "schedule").unwrap_or_else(|| "constant".into()),
                 flag_text(&m.flags, "preset").unwrap_or_else(|| "small".into()),
             );
+            if let Some(oversample) = flag_text(&m.flags, "oversample") {
+                schedule.push_str(&format!(", oversample {oversample}"));
+            }
             // An interrupted training's wall so far is not what the run costs.
             let walls: Vec<f64> = m
                 .seeds

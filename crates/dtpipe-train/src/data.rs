@@ -63,6 +63,8 @@ pub struct DataPlan {
     pub train_returns: Vec<f32>,
     /// filtered-bc: the lowest return kept.
     pub filter_threshold: Option<f32>,
+    /// Training windows per epoch of each source, repeats (`oversample`) counted.
+    pub source_windows: BTreeMap<String, u64>,
 }
 
 /// splitmix64 over the parts: independent seeds for each (purpose, epoch, chunk).
@@ -106,8 +108,14 @@ fn episode_returns(dir: &Path, manifest: &Manifest) -> Result<BTreeMap<EpisodeId
 impl DataPlan {
     /// Scans the `windows/k=K` shards' keys (not their tokens) and applies the manifest's split:
     /// its held-out episodes validate, the rest train (all of them, or the best few for
-    /// filtered BC).
-    pub fn new(dir: &Path, manifest: &Manifest, k: usize, filter: EpisodeFilter) -> Result<Self> {
+    /// filtered BC), each window of a source in `oversample` that many times per epoch.
+    pub fn new(
+        dir: &Path,
+        manifest: &Manifest,
+        k: usize,
+        filter: EpisodeFilter,
+        oversample: &BTreeMap<String, u32>,
+    ) -> Result<Self> {
         let Some(table) = manifest.windows(k) else {
             let have: Vec<String> = manifest.windows.iter().map(|w| w.k.to_string()).collect();
             bail!(
@@ -169,6 +177,15 @@ impl DataPlan {
             );
         }
         let split_rule = manifest.split.description.clone();
+        let sources: BTreeSet<&str> = episodes.iter().map(|(s, _)| s.as_str()).collect();
+        if let Some(tag) = oversample.keys().find(|t| !sources.contains(t.as_str())) {
+            bail!(
+                "{}: --oversample names source `{tag}`, which the dataset does not have (its \
+                 sources: {})",
+                dir.display(),
+                sources.into_iter().collect::<Vec<_>>().join(", ")
+            );
+        }
 
         let returns = episode_returns(dir, manifest)?;
         let mut train_ids: Vec<&EpisodeId> =
@@ -212,13 +229,19 @@ impl DataPlan {
             .collect::<Result<Vec<f32>>>()?;
 
         let (mut train_rows, mut valid_rows) = (0u64, 0u64);
+        let mut source_windows: BTreeMap<String, u64> = BTreeMap::new();
         for (group, k) in groups.iter_mut().zip(&keys) {
             for i in 0..group.rows {
                 let id = (k.source[i].clone(), k.episode[i].clone());
                 if valid.contains(&id) {
                     group.valid.push(i as u32);
                 } else if train_set.contains(&id) {
-                    group.train.push(i as u32);
+                    // Repeats sit side by side here; the shuffle buffer spreads them.
+                    let repeats = oversample.get(&id.0).copied().unwrap_or(1);
+                    group
+                        .train
+                        .extend(std::iter::repeat_n(i as u32, repeats as usize));
+                    *source_windows.entry(id.0).or_default() += u64::from(repeats);
                 }
             }
             train_rows += group.train.len() as u64;
@@ -236,11 +259,19 @@ impl DataPlan {
             split_rule,
             train_returns,
             filter_threshold,
+            source_windows,
         })
     }
 
+    /// The most rows one row group puts in the shuffle buffer (its training rows, repeats
+    /// counted, can outnumber its rows under `oversample`).
     fn max_group_rows(&self) -> usize {
-        self.groups.iter().map(|g| g.rows).max().unwrap_or(1).max(1)
+        self.groups
+            .iter()
+            .map(|g| g.rows.max(g.train.len()))
+            .max()
+            .unwrap_or(1)
+            .max(1)
     }
 }
 

@@ -403,6 +403,7 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
             &manifest,
             config.model.context,
             episode_filter(config.method, &config.train),
+            &config.train.oversample,
         )
         .map_err(|e| corrupt_or(&mut verifying, e))?;
         (config, Some(last), plan)
@@ -434,6 +435,7 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
             &manifest,
             context,
             episode_filter(opts.method, &opts.train),
+            &opts.train.oversample,
         )
         .map_err(|e| corrupt_or(&mut verifying, e))?;
         let mut config = fresh_config(opts, &manifest, &plan, manifest_sha.clone())?;
@@ -526,6 +528,18 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
         plan.valid_episodes,
         plan.split_rule
     );
+    if !train_cfg.oversample.is_empty() {
+        let share = |n: u64| 100.0 * n as f64 / plan.train_rows.max(1) as f64;
+        let per_source: Vec<String> = plan
+            .source_windows
+            .iter()
+            .map(|(tag, &n)| {
+                let times = train_cfg.oversample.get(tag).copied().unwrap_or(1);
+                format!("{tag} {n} ({:.0}%, ×{times})", share(n))
+            })
+            .collect();
+        tracing::info!("oversampled: per epoch {}", per_source.join(", "));
+    }
     if let Some(threshold) = plan.filter_threshold {
         tracing::info!(
             "filtered-bc: trains on the episodes with return ≥ {threshold}; its normalization \

@@ -177,7 +177,7 @@ fn an_interrupted_run_checkpoints_and_resumes() {
 fn prev_action_nonzero_share(data: &Path) -> f64 {
     use dtpipe_train::data::{DataPlan, EpisodeFilter, Loader};
     let m = dtpipe_dataset::Manifest::load(data).unwrap();
-    let plan = DataPlan::new(data, &m, 1, EpisodeFilter::All).unwrap();
+    let plan = DataPlan::new(data, &m, 1, EpisodeFilter::All, &Default::default()).unwrap();
     let loader = Loader::start(std::sync::Arc::new(plan), 32, 128, 2, 0, 0).unwrap();
     let (s, a) = (common::OBS_DIM, common::ACTION_DIM);
     let (mut nonzero, mut rows) = (0, 0);
@@ -189,6 +189,58 @@ fn prev_action_nonzero_share(data: &Path) -> f64 {
         }
     }
     nonzero as f64 / rows as f64
+}
+
+/// `oversample = {ph: 3}`: one epoch of the loader's stream holds every PH training window three
+/// times and every MH one once; a tag the data lacks is refused by name.
+#[test]
+fn oversampled_sources_repeat_in_every_epoch() {
+    use dtpipe_train::data::{DataPlan, EpisodeFilter, Loader};
+    use std::collections::{BTreeMap, HashMap};
+    let episodes: Vec<_> = (0..7)
+        .map(|i| common::episode(if i < 3 { "ph" } else { "mh" }, i, 12 + i, true, i == 6))
+        .collect();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = common::build(tmp.path(), &episodes, &[1]);
+    let m = dtpipe_dataset::Manifest::load(&data).unwrap();
+    let plain = DataPlan::new(&data, &m, 1, EpisodeFilter::All, &BTreeMap::new()).unwrap();
+    let oversample = BTreeMap::from([("ph".to_owned(), 3)]);
+    let plan = DataPlan::new(&data, &m, 1, EpisodeFilter::All, &oversample).unwrap();
+    let (ph, mh) = (plain.source_windows["ph"], plain.source_windows["mh"]);
+    // K = 1: one window per step of the training episodes (the split holds some out).
+    assert!(ph >= 12 && mh >= 15, "ph {ph}, mh {mh}");
+    assert_eq!(plain.train_rows, ph + mh);
+    assert_eq!(plan.source_windows["ph"], 3 * ph);
+    assert_eq!(plan.source_windows["mh"], mh);
+    assert_eq!(plan.train_rows, 3 * ph + mh);
+    assert_eq!(plan.train_episodes, plain.train_episodes);
+
+    let epoch = plan.train_rows as usize;
+    let loader = Loader::start(std::sync::Arc::new(plan), 16, 64, 2, 0, 0).unwrap();
+    let mut rows: Vec<Vec<u32>> = Vec::new();
+    while rows.len() < epoch {
+        let batch = loader.next_batch().unwrap();
+        let width = batch.tokens.len() / batch.rows;
+        rows.extend(
+            batch
+                .tokens
+                .chunks(width)
+                .map(|t| t.iter().map(|x| x.to_bits()).collect()),
+        );
+    }
+    rows.truncate(epoch);
+    let mut times: HashMap<Vec<u32>, u64> = HashMap::new();
+    for row in rows {
+        *times.entry(row).or_default() += 1;
+    }
+    let thrice = times.values().filter(|&&n| n == 3).count() as u64;
+    let once = times.values().filter(|&&n| n == 1).count() as u64;
+    assert_eq!((thrice, once, times.len() as u64), (ph, mh, ph + mh));
+
+    let unknown = BTreeMap::from([("mg".to_owned(), 2)]);
+    let e = DataPlan::new(&data, &m, 1, EpisodeFilter::All, &unknown).unwrap_err();
+    let e = format!("{e:#}");
+    assert!(e.contains("`mg`") && e.contains("mh, ph"), "{e}");
 }
 
 /// bc-action and rcbc (K = 1) are meant to see the previous action: under the `episode` rule

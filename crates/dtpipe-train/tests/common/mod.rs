@@ -66,17 +66,30 @@ pub fn build_with_rule(
 ) -> PathBuf {
     let out = dir.join("data");
     std::fs::create_dir_all(&out).unwrap();
-    let input = InputSource {
-        tag: "ph".into(),
-        file: "toy.hdf5".into(),
-        sha256: "0".repeat(64),
-        bytes: 0,
-        env_args: serde_json::json!({"env_name": "Toy", "type": 1, "env_kwargs": {}}),
-        demos_in_file: episodes.len(),
-        demos_used: episodes.len(),
-        filter_key: None,
-        masks: vec!["train".into(), "valid".into()],
-    };
+    // One input per source tag, in the order the episodes first name them.
+    let mut tags: Vec<&str> = Vec::new();
+    for e in episodes {
+        if !tags.contains(&e.source.as_str()) {
+            tags.push(&e.source);
+        }
+    }
+    let inputs: Vec<InputSource> = tags
+        .iter()
+        .map(|&tag| {
+            let demos = episodes.iter().filter(|e| e.source == tag).count();
+            InputSource {
+                tag: tag.into(),
+                file: format!("toy-{tag}.hdf5"),
+                sha256: "0".repeat(64),
+                bytes: 0,
+                env_args: serde_json::json!({"env_name": "Toy", "type": 1, "env_kwargs": {}}),
+                demos_in_file: demos,
+                demos_used: demos,
+                filter_key: None,
+                masks: vec!["train".into(), "valid".into()],
+            }
+        })
+        .collect();
     let config = BuildConfig {
         contexts: contexts.to_vec(),
         obs_keys: vec![("object".into(), OBS_DIM)],
@@ -86,6 +99,6 @@ pub fn build_with_rule(
         prev_action,
         valid_fraction: DEFAULT_VALID_FRACTION,
     };
-    build_dataset(&out, vec![input], episodes, &config, &|_| {}).expect("toy dataset");
+    build_dataset(&out, inputs, episodes, &config, &|_| {}).expect("toy dataset");
     out
 }
