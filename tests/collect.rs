@@ -40,7 +40,7 @@ fn tamper(path: &Path, demo: &str, step: usize) {
 /// The share of K = 1 training rows the loader serves whose previous action is non-zero.
 fn prev_action_nonzero_share(ds: &Path) -> f64 {
     let m = dtpipe_dataset::Manifest::load(ds).unwrap();
-    let plan = DataPlan::new(ds, &m, 1, EpisodeFilter::All).unwrap();
+    let plan = DataPlan::new(ds, &m, 1, EpisodeFilter::All, &Default::default()).unwrap();
     let loader = Loader::start(std::sync::Arc::new(plan), 16, 64, 2, 0, 0).unwrap();
     let (s, a, d) = (m.obs_dim, m.action_dim, m.token_dim);
     let (mut nonzero, mut rows) = (0, 0);
