@@ -73,7 +73,12 @@ fn train_from_a_toml_file_then_resume_with_more_steps() {
     // --resume needs only --out; any other option that differs from the run's is refused.
     let out = dtpipe_ok(&["train", "--out", s(&run), "--resume", "--steps", "20"]);
     assert!(out.contains("step 20"), "{out}");
-    for (flag, value) in [("--lr", "0.01"), ("--batch", "8"), ("--context", "1")] {
+    for (flag, value) in [
+        ("--lr", "0.01"),
+        ("--batch", "8"),
+        ("--context", "1"),
+        ("--oversample", "ph=2"),
+    ] {
         let e = dtpipe_err(&["train", "--out", s(&run), "--resume", flag, value]);
         assert!(
             e.contains(&format!("{flag} {value} differs from the run's")),

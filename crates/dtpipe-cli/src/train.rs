@@ -266,6 +266,13 @@ fn flag_of(key: &str) -> String {
     format!("--{}", key.replace('_', "-"))
 }
 
+fn oversample_or_none(oversample: &BTreeMap<String, u32>) -> String {
+    match oversample.is_empty() {
+        true => "none".into(),
+        false => dtpipe_train::config::oversample_text(oversample),
+    }
+}
+
 fn parse_oversample_arg(text: &str) -> Result<BTreeMap<String, u32>, String> {
     dtpipe_train::config::parse_oversample(text).map_err(|e| e.to_string())
 }
@@ -381,6 +388,16 @@ fn check_resume_flags(args: &Args, file: &FileArgs, saved: &RunConfig) -> Result
             "--threads".into(),
             args.threads.or(file.threads).map(|v| text(&v)),
             text(&saved.threads),
+        ),
+        // Compared here as well as with the schedule below, where an empty map (a config file's
+        // `oversample = {}`) would leave no key to compare.
+        (
+            "--oversample".into(),
+            args.oversample
+                .as_ref()
+                .or(file.oversample.as_ref())
+                .map(oversample_or_none),
+            oversample_or_none(&t.oversample),
         ),
     ];
     // The schedule: the options given, over the run's own, must give the run's own back (but

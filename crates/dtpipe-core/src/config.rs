@@ -402,10 +402,14 @@ impl TrainConfig {
         if self.prefetch == 0 {
             bail!("prefetch must be at least 1");
         }
-        if let Some((tag, _)) = self.oversample.iter().find(|(_, n)| **n == 0) {
+        if let Some((tag, n)) = self
+            .oversample
+            .iter()
+            .find(|(_, n)| !(1..=MAX_OVERSAMPLE).contains(*n))
+        {
             bail!(
-                "oversample {tag}=0: repeats start at 1 (train on fewer sources by leaving them \
-                 out of the dataset)"
+                "oversample {tag}={n}: repeats go from 1 to {MAX_OVERSAMPLE} (train on fewer \
+                 sources by leaving them out of the dataset)"
             );
         }
         Ok(())
@@ -438,15 +442,25 @@ pub fn parse_oversample(text: &str) -> Result<BTreeMap<String, u32>> {
         };
         let tag = tag.trim();
         let repeats: u32 = match n.trim().parse() {
-            Ok(r) if r >= 1 => r,
-            _ => bail!("oversample `{part}`: N must be a whole number of repeats, at least 1"),
+            Ok(r) if (1..=MAX_OVERSAMPLE).contains(&r) => r,
+            _ => bail!(
+                "oversample `{part}`: N must be a whole number of repeats, from 1 to \
+                 {MAX_OVERSAMPLE}"
+            ),
         };
         if tag.is_empty() || out.insert(tag.to_owned(), repeats).is_some() {
             bail!("oversample `{text}`: every source tag once, none empty");
         }
     }
+    if out.is_empty() {
+        bail!("oversample `{text}`: name at least one TAG=N (e.g. ph=10,mh=5)");
+    }
     Ok(out)
 }
+
+/// The most repeats one source may get: more would let a single row group outgrow the shuffle
+/// buffer many times over (the buffer holds whole row groups, repeats included).
+pub const MAX_OVERSAMPLE: u32 = 1000;
 
 /// The inverse of [`parse_oversample`], tags in order (`mh=5,ph=10`); empty for none.
 pub fn oversample_text(oversample: &BTreeMap<String, u32>) -> String {
@@ -470,8 +484,16 @@ mod tests {
         );
         assert_eq!(oversample_text(&parsed), "mh=5,ph=10");
         assert_eq!(parse_oversample(&oversample_text(&parsed)).unwrap(), parsed);
-        assert!(parse_oversample("").unwrap().is_empty());
-        for bad in ["ph", "ph=0", "ph=1.5", "ph=2,ph=3", "=2"] {
+        for bad in [
+            "",
+            ",",
+            "ph",
+            "ph=0",
+            "ph=1001",
+            "ph=1.5",
+            "ph=2,ph=3",
+            "=2",
+        ] {
             let e = parse_oversample(bad).unwrap_err().to_string();
             assert!(e.contains("oversample"), "{bad}: {e}");
         }
