@@ -277,16 +277,10 @@ fn parse_oversample_arg(text: &str) -> Result<BTreeMap<String, u32>, String> {
     dtpipe_train::config::parse_oversample(text).map_err(|e| e.to_string())
 }
 
-/// A config value as a flag would spell it (`0.01`, `cosine`, `mh=5,ph=10`).
+/// A config value as a flag would spell it (`0.01`, `cosine`).
 fn json_text(v: &serde_json::Value) -> String {
     match v {
         serde_json::Value::String(s) => s.clone(),
-        serde_json::Value::Null => "none".into(),
-        serde_json::Value::Object(map) => map
-            .iter()
-            .map(|(k, v)| format!("{k}={}", json_text(v)))
-            .collect::<Vec<_>>()
-            .join(","),
         other => other.to_string(),
     }
 }
@@ -389,8 +383,8 @@ fn check_resume_flags(args: &Args, file: &FileArgs, saved: &RunConfig) -> Result
             args.threads.or(file.threads).map(|v| text(&v)),
             text(&saved.threads),
         ),
-        // Compared here as well as with the schedule below, where an empty map (a config file's
-        // `oversample = {}`) would leave no key to compare.
+        // By value, not with the schedule's keys below: an empty map (a config file's
+        // `oversample = {}`) is left out of the JSON and would leave nothing to compare.
         (
             "--oversample".into(),
             args.oversample
@@ -405,7 +399,7 @@ fn check_resume_flags(args: &Args, file: &FileArgs, saved: &RunConfig) -> Result
     let asked = serde_json::to_value(train_config(args, file, t))?;
     let theirs = serde_json::to_value(t)?;
     for (key, value) in asked.as_object().expect("a struct").iter() {
-        if key != "steps" && theirs[key] != *value {
+        if key != "steps" && key != "oversample" && theirs[key] != *value {
             given.push((
                 flag_of(key),
                 Some(json_text(value)),

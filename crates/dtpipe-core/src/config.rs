@@ -402,17 +402,7 @@ impl TrainConfig {
         if self.prefetch == 0 {
             bail!("prefetch must be at least 1");
         }
-        if let Some((tag, n)) = self
-            .oversample
-            .iter()
-            .find(|(_, n)| !(1..=MAX_OVERSAMPLE).contains(*n))
-        {
-            bail!(
-                "oversample {tag}={n}: repeats go from 1 to {MAX_OVERSAMPLE} (train on fewer \
-                 sources by leaving them out of the dataset)"
-            );
-        }
-        Ok(())
+        check_oversample(&self.oversample)
     }
 
     /// Learning rate at optimizer step `step` (0-based): linear warmup from lr/warmup, then
@@ -441,12 +431,8 @@ pub fn parse_oversample(text: &str) -> Result<BTreeMap<String, u32>> {
             bail!("oversample `{part}`: expected TAG=N (e.g. ph=10,mh=5)");
         };
         let tag = tag.trim();
-        let repeats: u32 = match n.trim().parse() {
-            Ok(r) if (1..=MAX_OVERSAMPLE).contains(&r) => r,
-            _ => bail!(
-                "oversample `{part}`: N must be a whole number of repeats, from 1 to \
-                 {MAX_OVERSAMPLE}"
-            ),
+        let Ok(repeats) = n.trim().parse::<u32>() else {
+            bail!("oversample `{part}`: N must be a whole number of repeats");
         };
         if tag.is_empty() || out.insert(tag.to_owned(), repeats).is_some() {
             bail!("oversample `{text}`: every source tag once, none empty");
@@ -455,7 +441,22 @@ pub fn parse_oversample(text: &str) -> Result<BTreeMap<String, u32>> {
     if out.is_empty() {
         bail!("oversample `{text}`: name at least one TAG=N (e.g. ph=10,mh=5)");
     }
+    check_oversample(&out)?;
     Ok(out)
+}
+
+/// Repeats within 1..=[`MAX_OVERSAMPLE`], however the map was written (flag or config file).
+fn check_oversample(oversample: &BTreeMap<String, u32>) -> Result<()> {
+    match oversample
+        .iter()
+        .find(|(_, n)| !(1..=MAX_OVERSAMPLE).contains(*n))
+    {
+        Some((tag, n)) => bail!(
+            "oversample {tag}={n}: repeats go from 1 to {MAX_OVERSAMPLE} (train on fewer \
+             sources by leaving them out of the dataset)"
+        ),
+        None => Ok(()),
+    }
 }
 
 /// The most repeats one source may get: more would let a single row group outgrow the shuffle

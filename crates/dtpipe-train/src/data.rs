@@ -236,7 +236,8 @@ impl DataPlan {
                 if valid.contains(&id) {
                     group.valid.push(i as u32);
                 } else if train_set.contains(&id) {
-                    // Repeats sit side by side here; the shuffle buffer spreads them.
+                    // Repeats sit side by side here; the chunk's shuffle spreads them over
+                    // that chunk (not over the whole epoch).
                     let repeats = oversample.get(&id.0).copied().unwrap_or(1);
                     group
                         .train

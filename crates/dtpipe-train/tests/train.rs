@@ -216,21 +216,35 @@ fn oversampled_sources_repeat_in_every_epoch() {
     assert_eq!(plan.train_episodes, plain.train_episodes);
 
     let epoch = plan.train_rows as usize;
-    let loader = Loader::start(std::sync::Arc::new(plan), 16, 64, 2, 0, 0).unwrap();
-    let mut rows: Vec<Vec<u32>> = Vec::new();
-    while rows.len() < epoch {
-        let batch = loader.next_batch().unwrap();
-        let width = batch.tokens.len() / batch.rows;
-        rows.extend(
-            batch
-                .tokens
-                .chunks(width)
-                .map(|t| t.iter().map(|x| x.to_bits()).collect()),
+    let plan = std::sync::Arc::new(plan);
+    // The first `n` rows of the stream that starts at row `start`.
+    let stream = |start: u64, n: usize| {
+        let loader = Loader::start(plan.clone(), 16, 64, 2, 0, start).unwrap();
+        let mut rows: Vec<Vec<u32>> = Vec::new();
+        while rows.len() < n {
+            let batch = loader.next_batch().unwrap();
+            let width = batch.tokens.len() / batch.rows;
+            rows.extend(
+                batch
+                    .tokens
+                    .chunks(width)
+                    .map(|t| t.iter().map(|x| x.to_bits()).collect()),
+            );
+        }
+        rows.truncate(n);
+        rows
+    };
+    let two_epochs = stream(0, 2 * epoch);
+    // A resumed run picks the stream up at its position, inside a chunk or across the epoch.
+    for start in [37, epoch - 5] {
+        assert_eq!(
+            stream(start as u64, 40),
+            two_epochs[start..start + 40],
+            "start {start}"
         );
     }
-    rows.truncate(epoch);
     let mut times: HashMap<Vec<u32>, u64> = HashMap::new();
-    for row in rows {
+    for row in two_epochs[..epoch].iter().cloned() {
         *times.entry(row).or_default() += 1;
     }
     let thrice = times.values().filter(|&&n| n == 3).count() as u64;
