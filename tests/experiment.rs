@@ -1,8 +1,8 @@
 //! `dtpipe experiment` end to end against real robosuite (needs the set-up's venv): a tiny
 //! experiment (two collected Lift sources, BC and DT-3 on the `tiny` preset, a two-point
-//! learning curve, three final checkpoints, a two-target sweep) run once straight through, and
-//! once interrupted by Ctrl-C and run again: the rerun skips what was finished and the results
-//! equal the straight run's. Then the work directory goes (a fresh checkout): the committed
+//! learning curve rolled out as training reaches it, three final checkpoints, a two-target
+//! sweep) run once straight through, and once interrupted by Ctrl-C and run again: the rerun
+//! skips what was finished and the results equal the straight run's. Then the work directory goes (a fresh checkout): the committed
 //! results stand for the finished runs, and a new row collects only the data it needs.
 
 mod common;
@@ -107,7 +107,19 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
         "{plan}"
     );
 
-    ok(experiment(&file).output().unwrap());
+    let log = ok(experiment(&file).output().unwrap());
+    // Each run trains to its first curve point, rolls it out, then trains on from there.
+    for name in ["bc-s0-", "dt-3-s0-"] {
+        let at = |needle: &str| {
+            log.lines()
+                .position(|l| l.contains(needle) && l.contains(name))
+                .unwrap_or_else(|| panic!("no `{needle}` line for {name}:\n{log}"))
+        };
+        let first = at("(1200 steps), to step 600");
+        let curve = at("run      curve    ");
+        let rest = at("(1200 steps), resumed at step 600");
+        assert!(first < curve && curve < rest, "{log}");
+    }
     let a = results(&straight);
     assert_eq!(a["complete"], true, "{a:#}");
     let methods = a["methods"].as_array().unwrap();

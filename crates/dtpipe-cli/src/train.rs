@@ -115,6 +115,12 @@ pub struct Args {
     /// --steps, which may extend it.
     #[arg(long)]
     resume: bool,
+    /// Stop at step N of the schedule with a checkpoint and exit 0, as a finished segment: the
+    /// schedule stays --steps long (the learning rate at every step is the whole run's), and
+    /// `--resume` continues exactly as if the run had not paused. For evaluating a kept
+    /// checkpoint before training on [default: train to the end].
+    #[arg(long, value_name = "N")]
+    pause_at: Option<u64>,
     /// Replace an existing run directory in --out: the old run is set aside until the new one
     /// finishes (or is stopped with a checkpoint), and put back if it fails.
     #[arg(long)]
@@ -544,6 +550,7 @@ pub fn run(args: Args) -> Result<()> {
         progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
         verify_data: !args.no_verify,
         stop: Some(stop),
+        pause_at: args.pause_at,
     };
     let report = dtpipe_train::train(&opts)?;
     println!(
@@ -564,6 +571,14 @@ pub fn run(args: Args) -> Result<()> {
             report.run.display(),
         );
         std::process::exit(130);
+    }
+    if report.paused {
+        eprintln!(
+            "paused at step {} of {}: continue with `dtpipe train --out {} --resume`",
+            report.step,
+            report.steps,
+            report.run.display(),
+        );
     }
     Ok(())
 }

@@ -23,7 +23,7 @@ impl Invocation {
         }
     }
 
-    fn flag(mut self, name: &str, value: impl ToString) -> Self {
+    pub(crate) fn flag(mut self, name: &str, value: impl ToString) -> Self {
         self.args.push(format!("--{name}"));
         self.args.push(value.to_string());
         self

@@ -76,6 +76,10 @@ pub struct SeedResult {
     pub run: String,
     pub steps: u64,
     pub trained: bool,
+    /// Where a run still training stands (its last checkpoint's step); absent once it is
+    /// trained or before it starts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trained_to: Option<u64>,
     pub curve: Vec<CurvePoint>,
     pub finals: Vec<Evaluated>,
 }
@@ -151,7 +155,12 @@ fn val_loss_at(rows: &[MetricsRow], step: u64) -> Option<f64> {
 }
 
 fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedResult, [f64; 2])> {
-    let trained = train_state(run)? == TrainState::Done;
+    let state = train_state(run)?;
+    let trained = state == TrainState::Done;
+    let trained_to = match state {
+        TrainState::Resume { from } => Some(from),
+        _ => None,
+    };
     let metrics = read_metrics(&run.dir)?;
     let mut eval_s = 0.0;
     let curve_settings = plan.curve_settings();
@@ -194,6 +203,7 @@ fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedRes
             run: run.name.clone(),
             steps: run.steps,
             trained,
+            trained_to,
             curve,
             finals,
         },
@@ -482,7 +492,11 @@ impl ExperimentResults {
                     m.name,
                     s.seed,
                     s.run,
-                    if s.trained { "yes" } else { "no" },
+                    match (s.trained, s.trained_to) {
+                        (true, _) => "yes".to_string(),
+                        (false, Some(step)) => format!("to step {step} of {}", s.steps),
+                        (false, None) => "no".to_string(),
+                    },
                     s.final_of("best rollout")
                         .map(|f| f.step.to_string())
                         .unwrap_or_else(|| "–".into()),

@@ -1,6 +1,6 @@
 //! Runs a [`Plan`]: each stage whose output is missing, in order (collect, preprocess, then run
-//! by run: train, the curve's rollouts, the final evaluation), skipping what is done and
-//! resuming a training that was interrupted. A stage's output appears only once complete (every
+//! by run: train to each curve point and roll it out, train to the end, the final evaluation),
+//! skipping what is done and resuming a training that was interrupted or paused. A stage's output appears only once complete (every
 //! stage writes under a temporary name), so "its output exists" is "it is done".
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -311,20 +311,36 @@ impl Runner<'_> {
         self.execute(&what, &report, &eval)
     }
 
-    fn train(&mut self, run: &RunPlan) -> Result<bool> {
+    /// Trains `run` up to step `until` of its schedule (pausing there when it is not the end,
+    /// so the checkpoint kept there can be evaluated first); nothing when it is already there.
+    fn train(&mut self, run: &RunPlan, until: u64) -> Result<bool> {
         let what = format!("train    {} ({} steps)", run.name, run.steps);
         let out = run.dir.join(dtpipe_core::run::CONFIG_FILE);
+        let pause = |mut inv: Invocation| {
+            if until < run.steps {
+                inv = inv.flag("pause-at", until);
+            }
+            inv
+        };
+        let to = if until < run.steps {
+            format!(", to step {until}")
+        } else {
+            String::new()
+        };
         match train_state(run)? {
             TrainState::Done => {
-                (self.log)(&format!("done     {what}"));
+                if until == run.steps {
+                    (self.log)(&format!("done     {what}"));
+                }
                 Ok(true)
             }
+            TrainState::Resume { from } if from >= until => Ok(true),
             TrainState::Fresh { overwrite } => {
                 let mut inv = run.invocation.clone();
                 if overwrite {
                     inv.args.push("--overwrite".into());
                 }
-                self.execute(&what, &out, &inv)
+                self.execute(&format!("{what}{to}"), &out, &pause(inv))
             }
             TrainState::Resume { from } => {
                 let inv = Invocation {
@@ -337,7 +353,11 @@ impl Runner<'_> {
                         run.steps.to_string(),
                     ],
                 };
-                self.execute(&format!("{what}, resumed at step {from}"), &out, &inv)
+                self.execute(
+                    &format!("{what}, resumed at step {from}{to}"),
+                    &out,
+                    &pause(inv),
+                )
             }
         }
     }
@@ -362,11 +382,24 @@ impl Runner<'_> {
                 ));
                 continue;
             }
-            if !self.dataset(run.dataset)? || !self.train(run)? {
+            if !self.dataset(run.dataset)? {
                 return Ok(false);
             }
-            for step in plan.curve_steps(run) {
-                if !self.evaluate(run, step, &kept_checkpoint(step), &curve, "curve   ")? {
+            // Train to each curve point and evaluate it before training on: a run longer than
+            // a sitting leaves its curve so far, and the order of the work does not change the
+            // result (a pause continues exactly).
+            let curve_steps = plan.curve_steps(run);
+            let mut segments = curve_steps.clone();
+            if segments.last() != Some(&run.steps) {
+                segments.push(run.steps);
+            }
+            for step in segments {
+                if !self.train(run, step)? {
+                    return Ok(false);
+                }
+                if curve_steps.contains(&step)
+                    && !self.evaluate(run, step, &kept_checkpoint(step), &curve, "curve   ")?
+                {
                     return Ok(false);
                 }
             }
@@ -399,7 +432,7 @@ impl Runner<'_> {
                          names: training it again",
                         run.name
                     ));
-                    if !self.dataset(run.dataset)? || !self.train(run)? {
+                    if !self.dataset(run.dataset)? || !self.train(run, run.steps)? {
                         return Ok(false);
                     }
                 }

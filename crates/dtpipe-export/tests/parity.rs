@@ -58,6 +58,7 @@ fn train_run(
         progress: false,
         verify_data: true,
         stop: None,
+        pause_at: None,
     };
     train(&opts).expect("toy training");
     out

@@ -62,6 +62,11 @@ pub struct TrainOptions {
     pub verify_data: bool,
     /// Set (e.g. by a Ctrl-C handler) to stop after the current step with a checkpoint.
     pub stop: Option<Arc<AtomicBool>>,
+    /// Stop at this step of the schedule with a checkpoint, as a finished segment rather than
+    /// an interruption: the schedule (`train.steps`, the learning rate at every step) stays the
+    /// whole run's, so resuming from the pause continues exactly as if it had not paused. Lets
+    /// a caller evaluate a kept checkpoint before training on (the experiment runner's curve).
+    pub pause_at: Option<u64>,
 }
 
 /// How a run ended.
@@ -72,6 +77,10 @@ pub struct TrainReport {
     pub last_train_loss: f64,
     pub best_val_loss: f64,
     pub interrupted: bool,
+    /// Stopped at [`TrainOptions::pause_at`], before the schedule's end.
+    pub paused: bool,
+    /// The schedule's length (`--steps`, or what `--epochs` came to).
+    pub steps: u64,
     pub data_wait: f64,
     pub samples_per_s: f64,
 }
@@ -577,8 +586,11 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
     let mut total_wait = 0.0;
     let mut total_time = 0.0;
     let mut interrupted = false;
+    let until = opts
+        .pause_at
+        .map_or(train_cfg.steps, |p| p.min(train_cfg.steps));
 
-    while state.step < train_cfg.steps {
+    while state.step < until {
         let t0 = Instant::now();
         let batch = loader.next_batch()?;
         let waited = t0.elapsed().as_secs_f64();
@@ -610,6 +622,9 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
             .as_ref()
             .is_some_and(|s| s.load(Ordering::Relaxed));
         let end = state.step == train_cfg.steps || stop_now;
+        // A pause logs and checkpoints where it stops but validates only where the run would
+        // have anyway, so its best-validation checkpoint is the unpaused run's.
+        let pause = state.step == until && !end;
         let mut val_loss = None;
         if state.step.is_multiple_of(train_cfg.eval_every) || end {
             val_loss = validation_loss(&model, &valid, train_cfg.batch, device);
@@ -620,7 +635,7 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
                 save_checkpoint(&checkpoint_path(run, "best"), &vs, &optimizer, state)?;
             }
         }
-        if state.step.is_multiple_of(train_cfg.log_every) || end || val_loss.is_some() {
+        if state.step.is_multiple_of(train_cfg.log_every) || end || pause || val_loss.is_some() {
             let row = interval.row(state.step, lr, val_loss);
             last_train_loss = row.train_loss;
             last_samples_per_s = row.samples_per_s;
@@ -639,7 +654,7 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
             let kept = checkpoint_path(run, &kept_checkpoint(state.step));
             save_checkpoint(&kept, &vs, &optimizer, state)?;
         }
-        if state.step.is_multiple_of(train_cfg.checkpoint_every) || end {
+        if state.step.is_multiple_of(train_cfg.checkpoint_every) || end || pause {
             save_checkpoint(&checkpoint_path(run, "last"), &vs, &optimizer, state)?;
             let rows = read_metrics(run)?;
             plot_losses(
@@ -666,6 +681,8 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
         last_train_loss,
         best_val_loss: state.best_val_loss,
         interrupted,
+        paused: !interrupted && state.step < train_cfg.steps,
+        steps: train_cfg.steps,
         data_wait: if total_time > 0.0 {
             total_wait / total_time
         } else {

@@ -37,6 +37,7 @@ fn options(data: &Path, out: PathBuf, method: Method, context: usize, steps: u64
         progress: false,
         verify_data: true,
         stop: None,
+        pause_at: None,
     }
 }
 
@@ -142,6 +143,38 @@ fn same_seed_same_curve_and_resume_is_exact() {
     assert_eq!(report.step, 30);
     assert_eq!(train_losses(&split.out), train_losses(&straight.out));
     assert_eq!(weights(&split.out), weights(&straight.out));
+
+    // A cosine run paused at 15 of its 30 steps keeps its 30-step schedule: resumed, it ends
+    // where the unpaused run does, and so does its best-validation checkpoint.
+    let cosine = |name: &str| {
+        let mut o = options(&data, tmp.path().join(name), Method::Dt, 3, 30);
+        o.train.schedule = dtpipe_train::config::Schedule::Cosine;
+        o.train.eval_every = 10;
+        o
+    };
+    let unpaused = cosine("unpaused");
+    train(&unpaused).unwrap();
+    let mut paused = cosine("paused");
+    paused.pause_at = Some(15);
+    let report = train(&paused).unwrap();
+    assert!(report.paused && !report.interrupted, "{report:?}");
+    assert_eq!((report.step, report.steps), (15, 30));
+    assert_eq!(RunConfig::load(&paused.out).unwrap().train.steps, 30);
+    let mut rest = cosine("paused");
+    rest.resume = true;
+    let report = train(&rest).unwrap();
+    assert!(!report.paused && report.step == 30, "{report:?}");
+    assert_eq!(train_losses(&paused.out), train_losses(&unpaused.out));
+    assert_eq!(weights(&paused.out), weights(&unpaused.out));
+    let best = |run: &Path| {
+        run::load_trainer_state(
+            &run::read_checkpoint(&run::checkpoint_path(run, "best")).unwrap(),
+            Path::new("best"),
+        )
+        .unwrap()
+        .step
+    };
+    assert_eq!(best(&paused.out), best(&unpaused.out));
 
     // A different seed gives a different run.
     let mut other = options(&data, tmp.path().join("other"), Method::Dt, 3, 10);
