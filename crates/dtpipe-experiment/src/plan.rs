@@ -121,7 +121,13 @@ pub struct SourcePlan {
 pub struct DatasetPlan {
     pub tags: Vec<String>,
     pub dir: PathBuf,
+    /// Names the directory: the sources, the preprocess flags and the context lengths it holds.
     pub key: String,
+    /// What any one context's windows are made of: the key without the context lengths. A
+    /// run's key takes this one (its own K is among its flags), since `windows/k=K`, the steps,
+    /// the split and the statistics do not depend on which other lengths were preprocessed
+    /// beside it; so a row with a new K does not re-key the finished runs on the same data.
+    pub identity: String,
     pub contexts: Vec<usize>,
     pub invocation: Invocation,
 }
@@ -135,6 +141,9 @@ pub struct RunPlan {
     pub dir: PathBuf,
     pub name: String,
     pub key: String,
+    /// The name dtpipe 0.1 gave this run before its key left out the context lengths of the
+    /// other rows on its data: a run found only under it is renamed (see the runner).
+    pub legacy_name: String,
     pub dataset: usize,
     /// What `dtpipe train` is told (the experiment's flags, the method's over them).
     pub flags: Flags,
@@ -250,13 +259,18 @@ impl Plan {
                 if !cosine {
                     identity.remove("steps");
                 }
-                let key = key_of(&json!({
-                    "dataset": datasets[at].key,
-                    "train": toml_to_json(&identity),
-                    "seed": seed,
-                    "keep_every": experiment.curve.every,
-                }));
+                let key_on = |dataset: &str| {
+                    key_of(&json!({
+                        "dataset": dataset,
+                        "train": toml_to_json(&identity),
+                        "seed": seed,
+                        "keep_every": experiment.curve.every,
+                    }))
+                };
+                let key = key_on(&datasets[at].identity);
                 let name = format!("{}-s{seed}-{key}", slug(&m.name));
+                let legacy_name =
+                    format!("{}-s{seed}-{}", slug(&m.name), key_on(&datasets[at].key));
                 let dir = work.join("runs").join(&name);
                 let invocation = Invocation::new("train")
                     .path("data", &datasets[at].dir)
@@ -271,6 +285,7 @@ impl Plan {
                     dir,
                     name,
                     key,
+                    legacy_name,
                     dataset: at,
                     flags: flags.clone(),
                     steps,
@@ -298,6 +313,33 @@ impl Plan {
             datasets,
             runs,
         })
+    }
+
+    /// Where a run of an earlier dtpipe sits under its legacy name (`runs/<legacy name>`, and
+    /// nothing under its current name): such runs are renamed by the next `dtpipe experiment`.
+    pub fn legacy_runs(&self) -> Vec<&RunPlan> {
+        self.runs
+            .iter()
+            .filter(|r| r.legacy_name != r.name && !r.dir.exists())
+            .filter(|r| self.legacy_dir(r).exists())
+            .collect()
+    }
+
+    pub fn legacy_dir(&self, run: &RunPlan) -> PathBuf {
+        self.work.join("runs").join(&run.legacy_name)
+    }
+
+    /// The plan as an earlier dtpipe left the work directory: the runs [`Plan::legacy_runs`]
+    /// finds under their legacy names, for what reads the work directory without changing it
+    /// (`--dry-run`, `--report-only`, possibly beside a grid an older binary still runs).
+    pub fn with_legacy_names(&self) -> Plan {
+        let legacy: Vec<String> = self.legacy_runs().iter().map(|r| r.name.clone()).collect();
+        let mut view = self.clone();
+        for run in view.runs.iter_mut().filter(|r| legacy.contains(&r.name)) {
+            run.dir = self.work.join("runs").join(&run.legacy_name);
+            run.name = run.legacy_name.clone();
+        }
+        view
     }
 
     /// The steps whose kept checkpoints the curve evaluates.
@@ -443,10 +485,15 @@ fn dataset_plan(
 ) -> Result<DatasetPlan> {
     let used: Vec<&SourcePlan> = sources.iter().filter(|s| tags.contains(&s.tag)).collect();
     let contexts: Vec<usize> = contexts.into_iter().collect();
+    let sources_json: Vec<Value> = used.iter().map(|s| json!([s.tag, s.key])).collect();
     let key = key_of(&json!({
-        "sources": used.iter().map(|s| json!([s.tag, s.key])).collect::<Vec<_>>(),
+        "sources": sources_json,
         "preprocess": toml_to_json(&experiment.preprocess),
         "contexts": contexts,
+    }));
+    let identity = key_of(&json!({
+        "sources": sources_json,
+        "preprocess": toml_to_json(&experiment.preprocess),
     }));
     let dir = work.join("data").join(format!("{}-{key}", tags.join("-")));
     let mut inv = Invocation::new("preprocess");
@@ -462,6 +509,7 @@ fn dataset_plan(
         tags,
         dir,
         key,
+        identity,
         contexts,
         invocation: inv,
     })
@@ -570,6 +618,85 @@ seed = 2
             base.report_path(run, 20, &base.curve_settings()),
             base.report_path(run, 20, &base.final_settings())
         );
+    }
+
+    #[test]
+    fn a_row_with_a_new_context_length_keeps_the_other_runs() {
+        let base = Plan::new(experiment("")).unwrap();
+        let mut e = experiment("");
+        let row: crate::spec::MethodSpec =
+            toml::from_str("name = \"DT-10\"\ncontext = 10").unwrap();
+        e.method.push(row);
+        let grown = Plan::new(e).unwrap();
+        // The shared dataset now also holds K = 10: another directory, the same runs.
+        assert_eq!(grown.datasets[0].contexts, [1, 3, 10]);
+        assert_ne!(grown.datasets[0].dir, base.datasets[0].dir);
+        assert_eq!(grown.datasets[0].identity, base.datasets[0].identity);
+        for run in &base.runs {
+            let same = grown
+                .runs
+                .iter()
+                .find(|r| r.method == run.method && r.seed == run.seed)
+                .unwrap();
+            assert_eq!(same.name, run.name, "{}", run.method);
+            // The legacy names followed the context lengths, which is why they were dropped.
+            if run.dataset == 0 {
+                assert_ne!(same.legacy_name, run.legacy_name, "{}", run.method);
+            }
+        }
+        // Another preprocess flag is other data, for every run on it.
+        let mut e = experiment("");
+        e.preprocess
+            .insert("valid-fraction".into(), toml::Value::Float(0.2));
+        assert_ne!(
+            Plan::new(e).unwrap().datasets[0].identity,
+            base.datasets[0].identity
+        );
+    }
+
+    /// The shipped experiments' committed records were made under the legacy names: each
+    /// recorded run is a planned run's legacy name, so a fresh checkout still finds them.
+    #[test]
+    fn committed_records_are_found_under_their_legacy_names() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let mut checked = 0;
+        for entry in std::fs::read_dir(root.join("pipelines")).unwrap() {
+            let path = entry.unwrap().path();
+            let Ok(e) = Experiment::load(&path) else {
+                continue; // a `dtpipe train --config` file
+            };
+            let record = root.join("results").join(&e.name).join("results.json");
+            let Ok(text) = std::fs::read_to_string(&record) else {
+                continue;
+            };
+            let plan = Plan::new(e).unwrap();
+            let json: Value = serde_json::from_str(&text).unwrap();
+            for m in json["methods"].as_array().unwrap() {
+                for seed in m["seeds"].as_array().unwrap() {
+                    let name = seed["run"].as_str().unwrap();
+                    assert!(
+                        plan.runs
+                            .iter()
+                            .any(|r| r.legacy_name == name || r.name == name),
+                        "{}: recorded run {name} is no planned run's name",
+                        record.display()
+                    );
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked >= 8, "only {checked} recorded runs found");
+        // Names an earlier dtpipe gave, as its work directories hold them.
+        for (file, method, legacy) in [
+            ("lift-all-long.toml", "DT-3", "dt-3-s0-1bd59836c375"),
+            ("lift-all-long.toml", "BC", "bc-s0-faace77496f2"),
+            ("lift-all.toml", "BC", "bc-s0-dfd2e367ea11"),
+            ("lift-all-long-dt20.toml", "DT-20", "dt-20-s0-63b0f83ac992"),
+        ] {
+            let plan = Plan::new(Experiment::load(&root.join("pipelines").join(file)).unwrap());
+            let run = plan.unwrap().runs.into_iter().find(|r| r.method == method);
+            assert_eq!(run.unwrap().legacy_name, legacy, "{file} {method}");
+        }
     }
 
     #[test]

@@ -5,7 +5,8 @@
 //! machines keeps what each one finished, as long as its results were committed.
 //!
 //! A record stands for a run when its name matches (the name carries the hash of the run's
-//! data, flags and seed), the experiment's curve and eval settings are the same, and it holds
+//! data, flags and seed; the name an earlier dtpipe gave it matches too, and the table is
+//! rewritten under the current one), the experiment's curve and eval settings are the same, and it holds
 //! every curve point and final evaluation the plan asks for. A code change that changes outcomes
 //! under the same settings is not seen: `--ignore-recorded` runs everything again.
 
@@ -97,13 +98,13 @@ impl Recorded {
             .methods
             .iter()
             .flat_map(|m| &m.seeds)
-            .find(|s| s.run == run.name)?;
+            .find(|s| s.run == run.name || s.run == run.legacy_name)?;
         let curve: Vec<u64> = seed.curve.iter().map(|p| p.step).collect();
         let finished = crate::results::finished(plan, seed)
             && seed.steps == run.steps
             && curve == plan.curve_steps(run);
         finished.then(|| {
-            let wall = results.wall_s.get(&run.name).copied().unwrap_or([0.0; 2]);
+            let wall = results.wall_s.get(&seed.run).copied().unwrap_or([0.0; 2]);
             (seed, wall)
         })
     }
@@ -123,7 +124,7 @@ impl Recorded {
             .as_ref()?
             .sweep
             .as_ref()
-            .filter(|s| s.run == run.name && s.step == step)
+            .filter(|s| (s.run == run.name || s.run == run.legacy_name) && s.step == step)
             .filter(|s| s.settings == sweep_settings_json(plan))
     }
 

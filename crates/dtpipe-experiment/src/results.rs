@@ -263,6 +263,8 @@ pub fn gather(plan: &Plan, timings: &Timings, recorded: &Recorded) -> Result<Exp
                 && let Some((record, recorded_wall)) = recorded.run(plan, run)
             {
                 (seed, wall) = (record.clone(), recorded_wall);
+                // A record made under the run's legacy name is the run's under this one.
+                seed.run = run.name.clone();
             }
             wall_s.insert(run.name.clone(), wall);
             complete &= finished(plan, &seed);
@@ -329,7 +331,12 @@ pub fn gather(plan: &Plan, timings: &Timings, recorded: &Recorded) -> Result<Exp
                 });
             }
             None => match recorded.sweep(plan, run, step) {
-                Some(record) => results.sweep = Some(record.clone()),
+                Some(record) => {
+                    results.sweep = Some(SweepResult {
+                        run: run.name.clone(),
+                        ..record.clone()
+                    })
+                }
                 None => results.complete = false,
             },
         }

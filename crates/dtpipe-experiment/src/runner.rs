@@ -73,6 +73,21 @@ impl Timings {
         self.0.get(&output.display().to_string()).copied()
     }
 
+    /// Every output path that names `from` (a run's legacy name) names `to` instead.
+    fn rename_run(&mut self, from: &str, to: &str) {
+        let moved: Vec<(String, String)> = self
+            .0
+            .keys()
+            .filter(|k| k.contains(from))
+            .map(|k| (k.clone(), k.replace(from, to)))
+            .collect();
+        for (old, new) in moved {
+            if let Some(v) = self.0.remove(&old) {
+                self.0.insert(new, v);
+            }
+        }
+    }
+
     /// Adds to what the output already cost (a training resumed in three sittings is the sum).
     fn add(&mut self, output: &Path, seconds: f64) {
         *self.0.entry(output.display().to_string()).or_default() += seconds;
@@ -446,6 +461,54 @@ impl Runner<'_> {
     }
 }
 
+/// Moves the runs an earlier dtpipe left under their legacy names ([`Plan::legacy_runs`]) to
+/// their current names: the policies and reports named after each, its timings, and last its
+/// directory (so a run found under its current name has moved completely).
+pub fn rename_legacy_runs(
+    plan: &Plan,
+    timings: &mut Timings,
+    log: &mut dyn FnMut(&str),
+) -> Result<()> {
+    for run in plan.legacy_runs() {
+        let (from, to) = (&run.legacy_name, &run.name);
+        for sub in ["policies", "evals"] {
+            let dir = plan.work.join(sub);
+            if !dir.is_dir() {
+                continue;
+            }
+            let entries = std::fs::read_dir(&dir)
+                .with_context(|| format!("cannot read {}", dir.display()))?;
+            for entry in entries {
+                let path = entry?.path();
+                let Some(file) = path.file_name().and_then(|f| f.to_str()) else {
+                    continue;
+                };
+                if let Some(rest) = file.strip_prefix(&format!("{from}-")) {
+                    let target = dir.join(format!("{to}-{rest}"));
+                    std::fs::rename(&path, &target).with_context(|| {
+                        format!("cannot rename {} to {}", path.display(), target.display())
+                    })?;
+                }
+            }
+        }
+        timings.rename_run(from, to);
+        timings.save(&plan.work)?;
+        let legacy = plan.legacy_dir(run);
+        std::fs::rename(&legacy, &run.dir).with_context(|| {
+            format!(
+                "cannot rename {} to {}",
+                legacy.display(),
+                run.dir.display()
+            )
+        })?;
+        log(&format!(
+            "renamed  {from} → {to} (a run's key no longer covers the context lengths of the \
+             other rows on its data)"
+        ));
+    }
+    Ok(())
+}
+
 /// Runs what is left of `plan` (or, with `dry_run`, prints it), then writes the results
 /// directory with everything finished so far.
 pub fn run(
@@ -456,7 +519,24 @@ pub fn run(
 ) -> Result<(Outcome, Option<ExperimentResults>)> {
     std::fs::create_dir_all(&plan.work)
         .with_context(|| format!("cannot create {}", plan.work.display()))?;
-    let timings = Timings::load(&plan.work)?;
+    let mut timings = Timings::load(&plan.work)?;
+    // What only reads the work directory sees the runs where an earlier dtpipe left them;
+    // running renames them first.
+    let view;
+    let plan = if opts.dry_run || opts.report_only {
+        let legacy = plan.legacy_runs().len();
+        if legacy > 0 {
+            log(&format!(
+                "{legacy} run(s) are under the names an earlier dtpipe gave them; the next \
+                 `dtpipe experiment` without --dry-run/--report-only renames them"
+            ));
+        }
+        view = plan.with_legacy_names();
+        &view
+    } else {
+        rename_legacy_runs(plan, &mut timings, log)?;
+        plan
+    };
     let recorded = if opts.ignore_recorded {
         Recorded::none()
     } else {
@@ -503,6 +583,81 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn runs_under_legacy_names_are_renamed_with_their_outputs() {
+        let tmp = tempfile::tempdir().unwrap();
+        let work = tmp.path().join("work");
+        let text = format!(
+            r#"
+name = "t"
+work = "{}"
+[[data]]
+tag = "ph"
+collect = {{ task = "lift", tier = "ph", episodes = 4 }}
+[train]
+steps = 40
+[[method]]
+name = "DT-3"
+context = 3
+[curve]
+every = 20
+episodes = 2
+seed = 1
+[eval]
+episodes = 3
+seed = 2
+"#,
+            work.display()
+        );
+        let e: crate::spec::Experiment = toml::from_str(&text).unwrap();
+        let plan = Plan::new(e).unwrap();
+        let run = &plan.runs[0];
+        assert_ne!(run.name, run.legacy_name);
+        let legacy = plan.legacy_dir(run);
+        std::fs::create_dir_all(&legacy).unwrap();
+        std::fs::write(legacy.join("config.json"), "{}").unwrap();
+        let policy = plan.policy_path(run, 20);
+        let report = plan.report_path(run, 20, &plan.curve_settings());
+        let old = |p: &Path| {
+            let f = p.file_name().unwrap().to_str().unwrap();
+            p.with_file_name(f.replace(&run.name, &run.legacy_name))
+        };
+        for p in [&policy, &report] {
+            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+            std::fs::write(old(p), "x").unwrap();
+        }
+        // Another run's file stays where it is.
+        let other = plan
+            .work
+            .join("evals/dt-3-s1-0123456789ab-step20-eval-0.json");
+        std::fs::write(&other, "y").unwrap();
+        let mut timings = Timings::default();
+        timings.add(&legacy.join("config.json"), 5.0);
+        timings.add(&old(&report), 2.0);
+        timings.save(&plan.work).unwrap();
+        assert_eq!(plan.legacy_runs().len(), 1);
+        // The read-only view finds the run where it is.
+        let view = plan.with_legacy_names();
+        assert_eq!(view.runs[0].dir, legacy);
+        assert_eq!(
+            view.report_path(&view.runs[0], 20, &plan.curve_settings()),
+            old(&report)
+        );
+
+        let mut lines = Vec::new();
+        rename_legacy_runs(&plan, &mut timings, &mut |l| lines.push(l.to_string())).unwrap();
+        assert!(run.dir.join("config.json").is_file() && !legacy.exists());
+        assert!(policy.is_file() && report.is_file() && other.is_file());
+        assert!(!old(&policy).exists() && !old(&report).exists());
+        let saved = Timings::load(&plan.work).unwrap();
+        assert_eq!(saved.get(&run.dir.join("config.json")), Some(5.0));
+        assert_eq!(saved.get(&report), Some(2.0));
+        assert_eq!(saved.0.len(), 2);
+        assert!(lines[0].contains(&run.legacy_name), "{lines:?}");
+        // Done once: nothing left to rename.
+        assert!(plan.legacy_runs().is_empty());
+    }
 
     #[test]
     fn the_curve_chooses_the_most_successes_and_the_later_step_on_a_tie() {
