@@ -688,10 +688,9 @@ seed = 2
         assert!(checked >= 8, "only {checked} recorded runs found");
         // Names an earlier dtpipe gave, as its work directories hold them.
         for (file, method, legacy) in [
-            ("lift-all-long.toml", "DT-3", "dt-3-s0-1bd59836c375"),
-            ("lift-all-long.toml", "BC", "bc-s0-faace77496f2"),
             ("lift-all.toml", "BC", "bc-s0-dfd2e367ea11"),
-            ("lift-all-long-dt20.toml", "DT-20", "dt-20-s0-63b0f83ac992"),
+            ("lift-all.toml", "DT-3", "dt-3-s0-c9c75155ad4f"),
+            ("lift-all.toml", "BC (PH only)", "bc-ph-only-s0-8a0c68f96969"),
         ] {
             let plan = Plan::new(Experiment::load(&root.join("pipelines").join(file)).unwrap());
             let run = plan.unwrap().runs.into_iter().find(|r| r.method == method);
