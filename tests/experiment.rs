@@ -2,8 +2,9 @@
 //! experiment (two collected Lift sources, BC and DT-3 on the `tiny` preset, a two-point
 //! learning curve rolled out as training reaches it, three final checkpoints, a two-target
 //! sweep) run once straight through, and once interrupted by Ctrl-C and run again: the rerun
-//! skips what was finished and the results equal the straight run's. Then the work directory goes (a fresh checkout): the committed
-//! results stand for the finished runs, and a new row collects only the data it needs.
+//! skips what was finished and the results equal the straight run's. Then the work directory
+//! goes (a fresh checkout): the committed results stand for the finished runs, and a new row
+//! collects only the data it needs.
 
 mod common;
 

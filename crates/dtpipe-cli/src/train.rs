@@ -117,8 +117,9 @@ pub struct Args {
     resume: bool,
     /// Stop at step N of the schedule with a checkpoint and exit 0, as a finished segment: the
     /// schedule stays --steps long (the learning rate at every step is the whole run's), and
-    /// `--resume` continues exactly as if the run had not paused. For evaluating a kept
-    /// checkpoint before training on [default: train to the end].
+    /// `--resume` ends with the weights and checkpoints of a run that did not pause (its
+    /// metrics rows too when N is a multiple of --log-every). For evaluating a kept checkpoint
+    /// before training on [default: train to the end].
     #[arg(long, value_name = "N")]
     pause_at: Option<u64>,
     /// Replace an existing run directory in --out: the old run is set aside until the new one

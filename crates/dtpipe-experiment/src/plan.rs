@@ -91,6 +91,27 @@ pub fn key_of(identity: &Value) -> String {
     digest.iter().take(6).map(|b| format!("{b:02x}")).collect()
 }
 
+/// A run's key: its dataset's (a [`DatasetPlan::identity`]; an earlier dtpipe's runs, a
+/// [`DatasetPlan::key`]), its training flags, seed and checkpoint interval.
+pub(crate) fn run_key(dataset: &str, identity: &Value, seed: u64, keep_every: u64) -> String {
+    key_of(&json!({
+        "dataset": dataset,
+        "train": identity,
+        "seed": seed,
+        "keep_every": keep_every,
+    }))
+}
+
+/// The key in the name of the dataset directory a run's `config.json` names
+/// (`<tags>-<key>`).
+fn dataset_key_of(run_dir: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(run_dir.join(dtpipe_core::run::CONFIG_FILE)).ok()?;
+    let config: Value = serde_json::from_str(&text).ok()?;
+    let dir = Path::new(config["data"]["dir"].as_str()?);
+    let name = dir.file_name()?.to_str()?;
+    Some(name.rsplit_once('-')?.1.to_string())
+}
+
 /// `DT-20 (Gaussian)` → `dt-20-gaussian`.
 fn slug(name: &str) -> String {
     let mut out = String::new();
@@ -137,12 +158,19 @@ pub struct RunPlan {
     /// The method's row name.
     pub method: String,
     pub seed: u64,
-    /// `<work>/runs/<name>`; `name` also prefixes its policies and reports.
+    /// `<work>/runs/<stem>`.
     pub dir: PathBuf,
+    /// The run's name: its row, seed and key. Results and records know it by this.
     pub name: String,
+    /// Names its directory, policies and reports: the name, except in the read-only view of a
+    /// work directory that an earlier dtpipe left ([`Plan::with_legacy_names`]).
+    pub stem: String,
     pub key: String,
-    /// The name dtpipe 0.1 gave this run before its key left out the context lengths of the
-    /// other rows on its data: a run found only under it is renamed (see the runner).
+    /// The training flags that make the key (`steps` left out under a constant schedule).
+    pub identity: Value,
+    /// The name dtpipe 0.1 gave this run while the file's context lengths are what they are
+    /// now (its key covered the context lengths of every row on its data); records made under
+    /// it still stand for the run.
     pub legacy_name: String,
     pub dataset: usize,
     /// What `dtpipe train` is told (the experiment's flags, the method's over them).
@@ -259,18 +287,15 @@ impl Plan {
                 if !cosine {
                     identity.remove("steps");
                 }
-                let key_on = |dataset: &str| {
-                    key_of(&json!({
-                        "dataset": dataset,
-                        "train": toml_to_json(&identity),
-                        "seed": seed,
-                        "keep_every": experiment.curve.every,
-                    }))
-                };
-                let key = key_on(&datasets[at].identity);
+                let identity = toml_to_json(&identity);
+                let keep_every = experiment.curve.every;
+                let key = run_key(&datasets[at].identity, &identity, seed, keep_every);
                 let name = format!("{}-s{seed}-{key}", slug(&m.name));
-                let legacy_name =
-                    format!("{}-s{seed}-{}", slug(&m.name), key_on(&datasets[at].key));
+                let legacy_name = format!(
+                    "{}-s{seed}-{}",
+                    slug(&m.name),
+                    run_key(&datasets[at].key, &identity, seed, keep_every)
+                );
                 let dir = work.join("runs").join(&name);
                 let invocation = Invocation::new("train")
                     .path("data", &datasets[at].dir)
@@ -283,8 +308,10 @@ impl Plan {
                     method: m.name.clone(),
                     seed,
                     dir,
+                    stem: name.clone(),
                     name,
                     key,
+                    identity,
                     legacy_name,
                     dataset: at,
                     flags: flags.clone(),
@@ -315,29 +342,65 @@ impl Plan {
         })
     }
 
-    /// Where a run of an earlier dtpipe sits under its legacy name (`runs/<legacy name>`, and
-    /// nothing under its current name): such runs are renamed by the next `dtpipe experiment`.
-    pub fn legacy_runs(&self) -> Vec<&RunPlan> {
-        self.runs
-            .iter()
-            .filter(|r| r.legacy_name != r.name && !r.dir.exists())
-            .filter(|r| self.legacy_dir(r).exists())
-            .collect()
-    }
-
-    pub fn legacy_dir(&self, run: &RunPlan) -> PathBuf {
-        self.work.join("runs").join(&run.legacy_name)
+    /// Runs an earlier dtpipe left under another name, with where: nothing under the run's
+    /// name, and `runs/<legacy name>`, or any `runs/<row>-s<seed>-<hash>` whose hash is this
+    /// run's key on the dataset its `config.json` names (dtpipe 0.1 keyed a run by the dataset
+    /// directory's key, which covered the context lengths of every row then in the file, so a
+    /// row added since does not hide it). Renamed by the next `dtpipe experiment`.
+    pub fn legacy_runs(&self) -> Vec<(&RunPlan, PathBuf)> {
+        let runs_dir = self.work.join("runs");
+        let planned: BTreeSet<&str> = self.runs.iter().map(|r| r.name.as_str()).collect();
+        let others: Vec<(String, PathBuf)> = std::fs::read_dir(&runs_dir)
+            .into_iter()
+            .flatten()
+            .filter_map(|e| e.ok())
+            .filter_map(|e| Some((e.file_name().into_string().ok()?, e.path())))
+            .filter(|(name, path)| !planned.contains(name.as_str()) && path.is_dir())
+            .collect();
+        let mut found = Vec::new();
+        for run in &self.runs {
+            if run.dir.exists() {
+                continue;
+            }
+            let prefix = &run.name[..run.name.len() - run.key.len()];
+            let hit = others.iter().find(|(name, path)| {
+                let Some(hash) = name.strip_prefix(prefix) else {
+                    return false;
+                };
+                *name == run.legacy_name
+                    || dataset_key_of(path).is_some_and(|data| {
+                        run_key(&data, &run.identity, run.seed, self.experiment.curve.every) == hash
+                    })
+            });
+            if let Some((_, path)) = hit {
+                found.push((run, path.clone()));
+            }
+        }
+        found
     }
 
     /// The plan as an earlier dtpipe left the work directory: the runs [`Plan::legacy_runs`]
-    /// finds under their legacy names, for what reads the work directory without changing it
-    /// (`--dry-run`, `--report-only`, possibly beside a grid an older binary still runs).
+    /// finds keep their names but point at where they are, for what reads the work directory
+    /// without changing it (`--dry-run`, `--report-only`).
     pub fn with_legacy_names(&self) -> Plan {
-        let legacy: Vec<String> = self.legacy_runs().iter().map(|r| r.name.clone()).collect();
+        let moved: Vec<(String, PathBuf)> = self
+            .legacy_runs()
+            .into_iter()
+            .map(|(r, p)| (r.name.clone(), p))
+            .collect();
         let mut view = self.clone();
-        for run in view.runs.iter_mut().filter(|r| legacy.contains(&r.name)) {
-            run.dir = self.work.join("runs").join(&run.legacy_name);
-            run.name = run.legacy_name.clone();
+        for (name, path) in moved {
+            let run = view
+                .runs
+                .iter_mut()
+                .find(|r| r.name == name)
+                .expect("planned");
+            run.stem = path
+                .file_name()
+                .and_then(|f| f.to_str())
+                .expect("a UTF-8 directory name")
+                .to_string();
+            run.dir = path;
         }
         view
     }
@@ -382,7 +445,7 @@ impl Plan {
     pub fn policy_path(&self, run: &RunPlan, step: u64) -> PathBuf {
         self.work
             .join("policies")
-            .join(format!("{}-step{step}.onnx", run.name))
+            .join(format!("{}-step{step}.onnx", run.stem))
     }
 
     /// `checkpoint` is how export-onnx names it (`step-N`, `best`, `last`).
@@ -411,7 +474,7 @@ impl Plan {
         };
         self.work
             .join("evals")
-            .join(format!("{}-step{step}-{kind}-{key}.json", run.name))
+            .join(format!("{}-step{step}-{kind}-{key}.json", run.stem))
     }
 
     pub fn eval(&self, run: &RunPlan, step: u64, settings: &EvalSettings) -> Invocation {
@@ -690,7 +753,11 @@ seed = 2
         for (file, method, legacy) in [
             ("lift-all.toml", "BC", "bc-s0-dfd2e367ea11"),
             ("lift-all.toml", "DT-3", "dt-3-s0-c9c75155ad4f"),
-            ("lift-all.toml", "BC (PH only)", "bc-ph-only-s0-8a0c68f96969"),
+            (
+                "lift-all.toml",
+                "BC (PH only)",
+                "bc-ph-only-s0-8a0c68f96969",
+            ),
         ] {
             let plan = Plan::new(Experiment::load(&root.join("pipelines").join(file)).unwrap());
             let run = plan.unwrap().runs.into_iter().find(|r| r.method == method);

@@ -5,9 +5,10 @@
 //! machines keeps what each one finished, as long as its results were committed.
 //!
 //! A record stands for a run when its name matches (the name carries the hash of the run's
-//! data, flags and seed; the name an earlier dtpipe gave it matches too, and the table is
-//! rewritten under the current one), the experiment's curve and eval settings are the same, and it holds
-//! every curve point and final evaluation the plan asks for. A code change that changes outcomes
+//! data, flags and seed; the name an earlier dtpipe gave it while the file's context lengths
+//! were what they are now matches too, and the table is rewritten under the current one), the
+//! experiment's curve and eval settings are the same, and it holds every curve point and final
+//! evaluation the plan asks for. A code change that changes outcomes
 //! under the same settings is not seen: `--ignore-recorded` runs everything again.
 
 use std::path::{Path, PathBuf};

@@ -1,7 +1,8 @@
 //! Runs a [`Plan`]: each stage whose output is missing, in order (collect, preprocess, then run
 //! by run: train to each curve point and roll it out, train to the end, the final evaluation),
-//! skipping what is done and resuming a training that was interrupted or paused. A stage's output appears only once complete (every
-//! stage writes under a temporary name), so "its output exists" is "it is done".
+//! skipping what is done and resuming a training that was interrupted or paused. A stage's
+//! output appears only once complete (every stage writes under a temporary name), so "its
+//! output exists" is "it is done".
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -73,18 +74,22 @@ impl Timings {
         self.0.get(&output.display().to_string()).copied()
     }
 
-    /// Every output path that names `from` (a run's legacy name) names `to` instead.
-    fn rename_run(&mut self, from: &str, to: &str) {
-        let moved: Vec<(String, String)> = self
+    /// The outputs of run `from` (its directory's files, its policies and reports) as run
+    /// `to`'s; an entry already there adds up.
+    fn rename_run(&mut self, work: &Path, from: &str, to: &str) {
+        let dir = work.join("runs").join(from).display().to_string();
+        let files = [work.join("policies"), work.join("evals")]
+            .map(|d| d.join(format!("{from}-step")).display().to_string());
+        let moved: Vec<String> = self
             .0
             .keys()
-            .filter(|k| k.contains(from))
-            .map(|k| (k.clone(), k.replace(from, to)))
+            .filter(|k| k.starts_with(&format!("{dir}/")) || files.iter().any(|f| k.starts_with(f)))
+            .cloned()
             .collect();
-        for (old, new) in moved {
-            if let Some(v) = self.0.remove(&old) {
-                self.0.insert(new, v);
-            }
+        for old in moved {
+            let v = self.0.remove(&old).expect("listed");
+            let new = old.replacen(from, to, 1);
+            *self.0.entry(new).or_default() += v;
         }
     }
 
@@ -230,6 +235,10 @@ struct Runner<'a> {
     recorded: &'a Recorded,
     /// Stage outputs already found or made in this invocation (shared data is said once).
     ready: BTreeSet<PathBuf>,
+    /// Stages executed in this invocation.
+    executed: usize,
+    /// The command line for the results' header.
+    command: &'a str,
     log: &'a mut dyn FnMut(&str),
 }
 
@@ -285,6 +294,7 @@ impl Runner<'_> {
             std::fs::create_dir_all(parent)
                 .with_context(|| format!("cannot create {}", parent.display()))?;
         }
+        self.executed += 1;
         let started = Instant::now();
         let finished = self
             .exec
@@ -377,6 +387,15 @@ impl Runner<'_> {
         }
     }
 
+    fn write_results(&self) -> Result<()> {
+        let plan = self.plan;
+        results::gather(plan, &self.timings, self.recorded)?.write(
+            plan,
+            &plan.experiment.results_dir(),
+            self.command,
+        )
+    }
+
     fn all(&mut self) -> Result<bool> {
         let plan = self.plan;
         let curve = plan.curve_settings();
@@ -412,10 +431,15 @@ impl Runner<'_> {
                 if !self.train(run, step)? {
                     return Ok(false);
                 }
-                if curve_steps.contains(&step)
-                    && !self.evaluate(run, step, &kept_checkpoint(step), &curve, "curve   ")?
-                {
-                    return Ok(false);
+                if curve_steps.contains(&step) {
+                    let before = self.executed;
+                    if !self.evaluate(run, step, &kept_checkpoint(step), &curve, "curve   ")? {
+                        return Ok(false);
+                    }
+                    if self.executed > before {
+                        // The table so far, in case this sitting ends before the run does.
+                        self.write_results()?;
+                    }
                 }
             }
             let mut seen = Vec::new();
@@ -461,16 +485,22 @@ impl Runner<'_> {
     }
 }
 
-/// Moves the runs an earlier dtpipe left under their legacy names ([`Plan::legacy_runs`]) to
-/// their current names: the policies and reports named after each, its timings, and last its
-/// directory (so a run found under its current name has moved completely).
+/// Moves the runs an earlier dtpipe left under other names ([`Plan::legacy_runs`]) to their
+/// names: the policies and reports named after each, its timings, and last its directory (so a
+/// run found under its name has moved completely, and a rename cut short is finished by the
+/// next one).
 pub fn rename_legacy_runs(
     plan: &Plan,
     timings: &mut Timings,
     log: &mut dyn FnMut(&str),
 ) -> Result<()> {
-    for run in plan.legacy_runs() {
-        let (from, to) = (&run.legacy_name, &run.name);
+    for (run, legacy) in plan.legacy_runs() {
+        let from = legacy
+            .file_name()
+            .and_then(|f| f.to_str())
+            .context("a run directory's name is not UTF-8")?
+            .to_string();
+        let to = &run.name;
         for sub in ["policies", "evals"] {
             let dir = plan.work.join(sub);
             if !dir.is_dir() {
@@ -483,17 +513,16 @@ pub fn rename_legacy_runs(
                 let Some(file) = path.file_name().and_then(|f| f.to_str()) else {
                     continue;
                 };
-                if let Some(rest) = file.strip_prefix(&format!("{from}-")) {
-                    let target = dir.join(format!("{to}-{rest}"));
+                if let Some(rest) = file.strip_prefix(&format!("{from}-step")) {
+                    let target = dir.join(format!("{to}-step{rest}"));
                     std::fs::rename(&path, &target).with_context(|| {
                         format!("cannot rename {} to {}", path.display(), target.display())
                     })?;
                 }
             }
         }
-        timings.rename_run(from, to);
+        timings.rename_run(&plan.work, &from, to);
         timings.save(&plan.work)?;
-        let legacy = plan.legacy_dir(run);
         std::fs::rename(&legacy, &run.dir).with_context(|| {
             format!(
                 "cannot rename {} to {}",
@@ -565,6 +594,8 @@ pub fn run(
         timings,
         recorded: &recorded,
         ready: BTreeSet::new(),
+        executed: 0,
+        command: &opts.command,
         log,
     };
     let finished = runner.all()?;
@@ -600,6 +631,7 @@ steps = 40
 [[method]]
 name = "DT-3"
 context = 3
+seeds = [0, 1]
 [curve]
 every = 20
 episodes = 2
@@ -612,49 +644,68 @@ seed = 2
         );
         let e: crate::spec::Experiment = toml::from_str(&text).unwrap();
         let plan = Plan::new(e).unwrap();
-        let run = &plan.runs[0];
-        assert_ne!(run.name, run.legacy_name);
-        let legacy = plan.legacy_dir(run);
-        std::fs::create_dir_all(&legacy).unwrap();
-        std::fs::write(legacy.join("config.json"), "{}").unwrap();
-        let policy = plan.policy_path(run, 20);
-        let report = plan.report_path(run, 20, &plan.curve_settings());
-        let old = |p: &Path| {
-            let f = p.file_name().unwrap().to_str().unwrap();
-            p.with_file_name(f.replace(&run.name, &run.legacy_name))
-        };
-        for p in [&policy, &report] {
-            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
-            std::fs::write(old(p), "x").unwrap();
+        let runs_dir = plan.work.join("runs");
+        // Seed 0 under the legacy name of the file as it is; seed 1 under the name an earlier
+        // dtpipe gave it when the file's rows needed other context lengths (another dataset
+        // directory, named in its config).
+        let (a, b) = (&plan.runs[0], &plan.runs[1]);
+        assert_ne!(a.name, a.legacy_name);
+        let b_legacy = format!(
+            "dt-3-s1-{}",
+            crate::plan::run_key("0123456789ab", &b.identity, 1, 20)
+        );
+        let legacy_a = runs_dir.join(&a.legacy_name);
+        let legacy_b = runs_dir.join(&b_legacy);
+        for (dir, data) in [
+            (&legacy_a, "w/data/ph-ffffffffffff"),
+            (&legacy_b, "w/data/ph-0123456789ab"),
+        ] {
+            std::fs::create_dir_all(dir).unwrap();
+            let config = serde_json::json!({"data": {"dir": data}});
+            std::fs::write(dir.join("config.json"), config.to_string()).unwrap();
         }
-        // Another run's file stays where it is.
+        // An unplanned run whose hash matches nothing stays where it is.
+        let stray = runs_dir.join("dt-3-s0-0123456789ab");
+        std::fs::create_dir_all(&stray).unwrap();
+
+        let view = plan.with_legacy_names();
+        assert_eq!(view.runs[0].name, a.name);
+        assert_eq!(view.runs[0].dir, legacy_a);
+        assert_eq!(view.runs[1].dir, legacy_b);
+        let settings = plan.curve_settings();
+        let old_report = view.report_path(&view.runs[0], 20, &settings);
+        let old_policy = view.policy_path(&view.runs[0], 20);
+        assert!(old_report.to_str().unwrap().contains(&a.legacy_name));
+        for p in [&old_report, &old_policy] {
+            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+            std::fs::write(p, "x").unwrap();
+        }
+        // Another run's file whose name holds the legacy name, not as its start, stays.
         let other = plan
             .work
-            .join("evals/dt-3-s1-0123456789ab-step20-eval-0.json");
+            .join(format!("evals/x{}-step20-eval-0.json", a.legacy_name));
         std::fs::write(&other, "y").unwrap();
         let mut timings = Timings::default();
-        timings.add(&legacy.join("config.json"), 5.0);
-        timings.add(&old(&report), 2.0);
+        timings.add(&legacy_a.join("config.json"), 5.0);
+        timings.add(&old_report, 2.0);
+        timings.add(&other, 1.0);
         timings.save(&plan.work).unwrap();
-        assert_eq!(plan.legacy_runs().len(), 1);
-        // The read-only view finds the run where it is.
-        let view = plan.with_legacy_names();
-        assert_eq!(view.runs[0].dir, legacy);
-        assert_eq!(
-            view.report_path(&view.runs[0], 20, &plan.curve_settings()),
-            old(&report)
-        );
+        assert_eq!(plan.legacy_runs().len(), 2);
 
         let mut lines = Vec::new();
         rename_legacy_runs(&plan, &mut timings, &mut |l| lines.push(l.to_string())).unwrap();
-        assert!(run.dir.join("config.json").is_file() && !legacy.exists());
-        assert!(policy.is_file() && report.is_file() && other.is_file());
-        assert!(!old(&policy).exists() && !old(&report).exists());
+        assert_eq!(lines.len(), 2, "{lines:?}");
+        assert!(a.dir.join("config.json").is_file() && !legacy_a.exists());
+        assert!(b.dir.join("config.json").is_file() && !legacy_b.exists());
+        assert!(stray.is_dir() && other.is_file());
+        let report = plan.report_path(a, 20, &settings);
+        assert!(plan.policy_path(a, 20).is_file() && report.is_file());
+        assert!(!old_policy.exists() && !old_report.exists());
         let saved = Timings::load(&plan.work).unwrap();
-        assert_eq!(saved.get(&run.dir.join("config.json")), Some(5.0));
+        assert_eq!(saved.get(&a.dir.join("config.json")), Some(5.0));
         assert_eq!(saved.get(&report), Some(2.0));
-        assert_eq!(saved.0.len(), 2);
-        assert!(lines[0].contains(&run.legacy_name), "{lines:?}");
+        assert_eq!(saved.get(&other), Some(1.0));
+        assert_eq!(saved.0.len(), 3);
         // Done once: nothing left to rename.
         assert!(plan.legacy_runs().is_empty());
     }

@@ -64,8 +64,9 @@ pub struct TrainOptions {
     pub stop: Option<Arc<AtomicBool>>,
     /// Stop at this step of the schedule with a checkpoint, as a finished segment rather than
     /// an interruption: the schedule (`train.steps`, the learning rate at every step) stays the
-    /// whole run's, so resuming from the pause continues exactly as if it had not paused. Lets
-    /// a caller evaluate a kept checkpoint before training on (the experiment runner's curve).
+    /// whole run's, so resuming from the pause ends with the unpaused run's weights and
+    /// checkpoints (and its metrics rows when the step is a multiple of `log_every`). Lets a
+    /// caller evaluate a kept checkpoint before training on (the experiment runner's curve).
     pub pause_at: Option<u64>,
 }
 
@@ -337,6 +338,9 @@ static ONE_RUN_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// Trains (or resumes) a run as `opts` says.
 pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
+    if opts.pause_at == Some(0) {
+        bail!("--pause-at must be at least 1");
+    }
     let _turn = ONE_RUN_AT_A_TIME
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
@@ -500,6 +504,14 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
                 state.step
             );
         }
+        if let Some(at) = opts.pause_at
+            && at <= state.step
+        {
+            bail!(
+                "--pause-at {at}: the run's last checkpoint is already at step {}",
+                state.step
+            );
+        }
         tracing::info!("resuming {} at step {}", run.display(), state.step);
     }
     // What a killed earlier run of this directory left (its process is gone).
@@ -621,12 +633,12 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
             .stop
             .as_ref()
             .is_some_and(|s| s.load(Ordering::Relaxed));
-        let end = state.step == train_cfg.steps || stop_now;
-        // A pause logs and checkpoints where it stops but validates only where the run would
-        // have anyway, so its best-validation checkpoint is the unpaused run's.
-        let pause = state.step == until && !end;
+        let finished = state.step == train_cfg.steps;
+        // A pause or a Ctrl-C logs and checkpoints where it stops but validates only where the
+        // whole run would, so a resumed run's best-validation checkpoint is the unbroken one's.
+        let stopping = !finished && (stop_now || state.step == until);
         let mut val_loss = None;
-        if state.step.is_multiple_of(train_cfg.eval_every) || end {
+        if state.step.is_multiple_of(train_cfg.eval_every) || finished {
             val_loss = validation_loss(&model, &valid, train_cfg.batch, device);
             if let Some(v) = val_loss
                 && v < state.best_val_loss
@@ -635,7 +647,11 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
                 save_checkpoint(&checkpoint_path(run, "best"), &vs, &optimizer, state)?;
             }
         }
-        if state.step.is_multiple_of(train_cfg.log_every) || end || pause || val_loss.is_some() {
+        if state.step.is_multiple_of(train_cfg.log_every)
+            || finished
+            || stopping
+            || val_loss.is_some()
+        {
             let row = interval.row(state.step, lr, val_loss);
             last_train_loss = row.train_loss;
             last_samples_per_s = row.samples_per_s;
@@ -654,7 +670,7 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
             let kept = checkpoint_path(run, &kept_checkpoint(state.step));
             save_checkpoint(&kept, &vs, &optimizer, state)?;
         }
-        if state.step.is_multiple_of(train_cfg.checkpoint_every) || end || pause {
+        if state.step.is_multiple_of(train_cfg.checkpoint_every) || finished || stopping {
             save_checkpoint(&checkpoint_path(run, "last"), &vs, &optimizer, state)?;
             let rows = read_metrics(run)?;
             plot_losses(

@@ -55,6 +55,33 @@ fn weights(run: &Path) -> Vec<(String, Vec<f32>)> {
     out
 }
 
+/// Every logged number but the timings.
+fn metric_rows(run: &Path) -> Vec<(u64, f64, Option<f64>, f64, f64)> {
+    read_metrics(run)
+        .unwrap()
+        .iter()
+        .map(|r| (r.step, r.train_loss, r.val_loss, r.lr, r.grad_norm))
+        .collect()
+}
+
+fn checkpoint_step(run: &Path, name: &str) -> u64 {
+    let path = run::checkpoint_path(run, name);
+    run::load_trainer_state(&run::read_checkpoint(&path).unwrap(), &path)
+        .unwrap()
+        .step
+}
+
+fn checkpoint_weights(run: &Path, name: &str) -> Vec<(String, Vec<f32>)> {
+    let tensors = run::read_checkpoint(&run::checkpoint_path(run, name)).unwrap();
+    let mut out: Vec<(String, Vec<f32>)> = tensors
+        .into_iter()
+        .filter(|(n, _)| n.starts_with("model."))
+        .map(|(n, t)| (n, Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()))
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
 fn train_losses(run: &Path) -> Vec<(u64, f64)> {
     read_metrics(run)
         .unwrap()
@@ -144,8 +171,8 @@ fn same_seed_same_curve_and_resume_is_exact() {
     assert_eq!(train_losses(&split.out), train_losses(&straight.out));
     assert_eq!(weights(&split.out), weights(&straight.out));
 
-    // A cosine run paused at 15 of its 30 steps keeps its 30-step schedule: resumed, it ends
-    // where the unpaused run does, and so does its best-validation checkpoint.
+    // A cosine run paused at 15 of its 30 steps keeps its 30-step schedule: resumed, it logs,
+    // ends and keeps the best-validation checkpoint of the unpaused run.
     let cosine = |name: &str| {
         let mut o = options(&data, tmp.path().join(name), Method::Dt, 3, 30);
         o.train.schedule = dtpipe_train::config::Schedule::Cosine;
@@ -154,27 +181,46 @@ fn same_seed_same_curve_and_resume_is_exact() {
     };
     let unpaused = cosine("unpaused");
     train(&unpaused).unwrap();
-    let mut paused = cosine("paused");
-    paused.pause_at = Some(15);
-    let report = train(&paused).unwrap();
-    assert!(report.paused && !report.interrupted, "{report:?}");
-    assert_eq!((report.step, report.steps), (15, 30));
-    assert_eq!(RunConfig::load(&paused.out).unwrap().train.steps, 30);
-    let mut rest = cosine("paused");
-    rest.resume = true;
-    let report = train(&rest).unwrap();
-    assert!(!report.paused && report.step == 30, "{report:?}");
-    assert_eq!(train_losses(&paused.out), train_losses(&unpaused.out));
-    assert_eq!(weights(&paused.out), weights(&unpaused.out));
-    let best = |run: &Path| {
-        run::load_trainer_state(
-            &run::read_checkpoint(&run::checkpoint_path(run, "best")).unwrap(),
-            Path::new("best"),
-        )
-        .unwrap()
-        .step
-    };
-    assert_eq!(best(&paused.out), best(&unpaused.out));
+    for at in [15, 17] {
+        let name = format!("paused-{at}");
+        let mut paused = cosine(&name);
+        paused.pause_at = Some(at);
+        let report = train(&paused).unwrap();
+        assert!(report.paused && !report.interrupted, "{report:?}");
+        assert_eq!((report.step, report.steps), (at, 30));
+        assert_eq!(checkpoint_step(&paused.out, "last"), at);
+        assert_eq!(RunConfig::load(&paused.out).unwrap().train.steps, 30);
+        // Pausing where it already is, is refused.
+        let mut again = cosine(&name);
+        (again.resume, again.pause_at) = (true, Some(at));
+        assert!(error_of(&again).contains("already at step"));
+        let mut rest = cosine(&name);
+        rest.resume = true;
+        let report = train(&rest).unwrap();
+        assert!(!report.paused && report.step == 30, "{report:?}");
+        assert_eq!(
+            weights(&paused.out),
+            weights(&unpaused.out),
+            "paused at {at}"
+        );
+        assert_eq!(
+            checkpoint_step(&paused.out, "best"),
+            checkpoint_step(&unpaused.out, "best")
+        );
+        assert_eq!(
+            checkpoint_weights(&paused.out, "best"),
+            checkpoint_weights(&unpaused.out, "best")
+        );
+        // At a multiple of the logging interval every row is the unpaused run's; elsewhere the
+        // pause adds a row there and the next one averages the steps after it.
+        if at % 5 == 0 {
+            assert_eq!(metric_rows(&paused.out), metric_rows(&unpaused.out));
+        }
+    }
+    let mut zero = cosine("zero");
+    zero.pause_at = Some(0);
+    assert!(error_of(&zero).contains("at least 1"));
+    assert!(!zero.out.exists());
 
     // A different seed gives a different run.
     let mut other = options(&data, tmp.path().join("other"), Method::Dt, 3, 10);
@@ -201,6 +247,10 @@ fn an_interrupted_run_checkpoints_and_resumes() {
     )
     .unwrap();
     assert_eq!(state.step, 1);
+    // A stop validates only where the whole run would (every 20 steps here).
+    let rows = read_metrics(&opts.out).unwrap();
+    assert_eq!(rows.len(), 1);
+    assert_eq!((rows[0].step, rows[0].val_loss), (1, None));
     let mut resumed = options(&data, opts.out.clone(), Method::Dt, 3, 4);
     resumed.resume = true;
     assert_eq!(train(&resumed).unwrap().step, 4);
