@@ -578,13 +578,12 @@ fn dataset_plan(
     })
 }
 
+/// The small experiment the unit tests plan: ph and mg sources, BC, DT-3 with seeds 0 and 1,
+/// BC on ph alone, work directory `w` (tests that touch it set their own).
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn experiment(extra: &str) -> Experiment {
-        let text = format!(
-            r#"
+pub(crate) fn test_experiment(extra: &str) -> Experiment {
+    let text = format!(
+        r#"
 name = "t"
 work = "w"
 [[data]]
@@ -616,15 +615,19 @@ episodes = 3
 seed = 2
 {extra}
 "#
-        );
-        let e: Experiment = toml::from_str(&text).unwrap();
-        e.validate().unwrap();
-        e
-    }
+    );
+    let e: Experiment = toml::from_str(&text).unwrap();
+    e.validate().unwrap();
+    e
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
 
     #[test]
     fn datasets_are_shared_and_hold_every_context_their_runs_need() {
-        let plan = Plan::new(experiment("")).unwrap();
+        let plan = Plan::new(test_experiment("")).unwrap();
         assert_eq!(plan.datasets.len(), 2);
         assert_eq!(plan.datasets[0].tags, ["ph", "mg"]);
         assert_eq!(plan.datasets[0].contexts, [1, 3]);
@@ -654,22 +657,22 @@ seed = 2
 
     #[test]
     fn keys_follow_what_changes_the_output() {
-        let base = Plan::new(experiment("")).unwrap();
+        let base = Plan::new(test_experiment("")).unwrap();
         // Same file again: same keys.
-        let again = Plan::new(experiment("")).unwrap();
+        let again = Plan::new(test_experiment("")).unwrap();
         assert_eq!(base.runs[1].key, again.runs[1].key);
         assert_ne!(base.runs[1].key, base.runs[3].key, "seeds differ");
         // A longer constant schedule continues the same run.
-        let mut e = experiment("");
+        let mut e = test_experiment("");
         e.train.insert("steps".into(), toml::Value::Integer(80));
         let longer = Plan::new(e).unwrap();
         assert_eq!(longer.runs[1].key, base.runs[1].key);
         assert_eq!(longer.runs[1].steps, 80);
         // Anything else makes another run, and another dataset changes every run on it.
-        let mut e = experiment("");
+        let mut e = test_experiment("");
         e.train.insert("lr".into(), toml::Value::Float(1e-3));
         assert_ne!(Plan::new(e).unwrap().runs[1].key, base.runs[1].key);
-        let mut e = experiment("");
+        let mut e = test_experiment("");
         e.preprocess
             .insert("valid-fraction".into(), toml::Value::Float(0.2));
         let other = Plan::new(e).unwrap();
@@ -685,8 +688,8 @@ seed = 2
 
     #[test]
     fn a_row_with_a_new_context_length_keeps_the_other_runs() {
-        let base = Plan::new(experiment("")).unwrap();
-        let mut e = experiment("");
+        let base = Plan::new(test_experiment("")).unwrap();
+        let mut e = test_experiment("");
         let row: crate::spec::MethodSpec =
             toml::from_str("name = \"DT-10\"\ncontext = 10").unwrap();
         e.method.push(row);
@@ -708,7 +711,7 @@ seed = 2
             }
         }
         // Another preprocess flag is other data, for every run on it.
-        let mut e = experiment("");
+        let mut e = test_experiment("");
         e.preprocess
             .insert("valid-fraction".into(), toml::Value::Float(0.2));
         assert_ne!(

@@ -618,37 +618,22 @@ mod tests {
     #[test]
     fn runs_under_legacy_names_are_renamed_with_their_outputs() {
         let tmp = tempfile::tempdir().unwrap();
-        let work = tmp.path().join("work");
-        let text = format!(
-            r#"
-name = "t"
-work = "{}"
-[[data]]
-tag = "ph"
-collect = {{ task = "lift", tier = "ph", episodes = 4 }}
-[train]
-steps = 40
-[[method]]
-name = "DT-3"
-context = 3
-seeds = [0, 1]
-[curve]
-every = 20
-episodes = 2
-seed = 1
-[eval]
-episodes = 3
-seed = 2
-"#,
-            work.display()
-        );
-        let e: crate::spec::Experiment = toml::from_str(&text).unwrap();
+        let mut e = crate::plan::test_experiment("");
+        e.work = Some(tmp.path().join("work"));
         let plan = Plan::new(e).unwrap();
         let runs_dir = plan.work.join("runs");
         // Seed 0 under the legacy name of the file as it is; seed 1 under the name an earlier
         // dtpipe gave it when the file's rows needed other context lengths (another dataset
         // directory, named in its config).
-        let (a, b) = (&plan.runs[0], &plan.runs[1]);
+        let run = |seed| {
+            let i = plan
+                .runs
+                .iter()
+                .position(|r| r.method == "DT-3" && r.seed == seed);
+            i.expect("planned")
+        };
+        let (ia, ib) = (run(0), run(1));
+        let (a, b) = (&plan.runs[ia], &plan.runs[ib]);
         assert_ne!(a.name, a.legacy_name);
         let b_legacy = format!(
             "dt-3-s1-{}",
@@ -657,8 +642,8 @@ seed = 2
         let legacy_a = runs_dir.join(&a.legacy_name);
         let legacy_b = runs_dir.join(&b_legacy);
         for (dir, data) in [
-            (&legacy_a, "w/data/ph-ffffffffffff"),
-            (&legacy_b, "w/data/ph-0123456789ab"),
+            (&legacy_a, "w/data/ph-mg-ffffffffffff"),
+            (&legacy_b, "w/data/ph-mg-0123456789ab"),
         ] {
             std::fs::create_dir_all(dir).unwrap();
             let config = serde_json::json!({"data": {"dir": data}});
@@ -669,12 +654,12 @@ seed = 2
         std::fs::create_dir_all(&stray).unwrap();
 
         let view = plan.with_legacy_names();
-        assert_eq!(view.runs[0].name, a.name);
-        assert_eq!(view.runs[0].dir, legacy_a);
-        assert_eq!(view.runs[1].dir, legacy_b);
+        assert_eq!(view.runs[ia].name, a.name);
+        assert_eq!(view.runs[ia].dir, legacy_a);
+        assert_eq!(view.runs[ib].dir, legacy_b);
         let settings = plan.curve_settings();
-        let old_report = view.report_path(&view.runs[0], 20, &settings);
-        let old_policy = view.policy_path(&view.runs[0], 20);
+        let old_report = view.report_path(&view.runs[ia], 20, &settings);
+        let old_policy = view.policy_path(&view.runs[ia], 20);
         assert!(old_report.to_str().unwrap().contains(&a.legacy_name));
         for p in [&old_report, &old_policy] {
             std::fs::create_dir_all(p.parent().unwrap()).unwrap();
