@@ -3,8 +3,8 @@
 //! learning curve rolled out as training reaches it, three final checkpoints, a two-target
 //! sweep) run once straight through, and once interrupted by Ctrl-C and run again: the rerun
 //! skips what was finished and the results equal the straight run's. Then the work directory
-//! goes (a fresh checkout): the committed results stand for the finished runs, and a new row
-//! collects only the data it needs.
+//! goes (a fresh checkout): the committed results stand for the finished runs, and new rows
+//! collect only the data they need, one of them run alone with `--only`.
 
 mod common;
 
@@ -237,10 +237,11 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
     );
     assert_eq!(results(&broken), b);
 
-    // A new row: only its data is collected again (ph, not mg), the recorded rows stay.
+    // New rows: only their data is collected again (ph, not mg), the recorded rows stay.
+    // `--only` runs one of them; the other (a DT with a weight average) waits.
     let mut text = std::fs::read_to_string(&file).unwrap();
     text.push_str("\n[[method]]\nname = \"BC (PH only)\"\nmethod = \"bc\"\ndata = [\"ph\"]\n");
-    std::fs::write(&file, text).unwrap();
+    std::fs::write(&file, &text).unwrap();
     let plan = ok(experiment(&file).arg("--dry-run").output().unwrap());
     assert!(
         plan.contains("unneeded      dtpipe collect --task lift --tier mg")
@@ -248,11 +249,31 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
             && plan.contains("recorded      dt-3-s0-"),
         "{plan}"
     );
-    let grown = ok(experiment(&file).output().unwrap());
+    text.push_str("\n[[method]]\nname = \"DT-3, EMA\"\ncontext = 3\nema-decay = 0.9\n");
+    std::fs::write(&file, &text).unwrap();
+    let plan = ok(experiment(&file).arg("--dry-run").output().unwrap());
+    assert!(
+        !plan.contains("unneeded") && plan.contains("--ema-decay 0.9"),
+        "{plan}"
+    );
+    let unknown = experiment(&file).args(["--only", "DT-4"]).output().unwrap();
+    let said = String::from_utf8_lossy(&unknown.stderr);
+    assert!(
+        !unknown.status.success()
+            && said.contains("no such method")
+            && said.contains("BC (PH only)"),
+        "{said}"
+    );
+    let grown = ok(experiment(&file)
+        .args(["--only", "BC (PH only)"])
+        .output()
+        .unwrap());
     assert!(
         grown.contains("run      collect  ph")
             && !grown.contains("collect  mg")
-            && grown.contains("run      train    bc-ph-only-s0-"),
+            && grown.contains("run      train    bc-ph-only-s0-")
+            && grown.contains("skipped  dt-3-ema-s0-")
+            && !grown.contains("train    dt-3-ema-s0-"),
         "{grown}"
     );
     let c = results(&broken);
@@ -260,5 +281,20 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
     assert_eq!(c["methods"][1], b["methods"][1]);
     assert_eq!(c["sweep"], b["sweep"]);
     assert_eq!(c["methods"][2]["selected"]["episodes"], 2, "{c:#}");
-    assert_eq!(c["complete"], true);
+    assert_eq!(c["complete"], false);
+
+    // The rest: the averaged DT needs mg again (this work directory is the fresh one), not ph.
+    let rest = ok(experiment(&file).output().unwrap());
+    assert!(
+        rest.contains("run      train    dt-3-ema-s0-")
+            && rest.contains("run      collect  mg")
+            && !rest.contains("run      collect  ph")
+            && !rest.contains("run      train    bc-ph-only"),
+        "{rest}"
+    );
+    let d = results(&broken);
+    assert_eq!(d["methods"][2], c["methods"][2]);
+    assert_eq!(d["methods"][3]["flags"]["ema-decay"], 0.9, "{d:#}");
+    assert_eq!(d["methods"][3]["selected"]["episodes"], 2, "{d:#}");
+    assert_eq!(d["complete"], true);
 }

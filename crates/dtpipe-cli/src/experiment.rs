@@ -29,6 +29,10 @@ pub struct Args {
     /// checkout continues a grid from its committed results).
     #[arg(long)]
     ignore_recorded: bool,
+    /// Run only the rows (methods) of these names, e.g. `--only "DT-3, EMA"` (repeatable);
+    /// the table still shows every row's finished stages [default: every row, in file order].
+    #[arg(long, value_name = "METHOD", conflicts_with_all = ["dry_run", "report_only"])]
+    only: Vec<String>,
     /// Work directory for stage outputs [default: the file's `work`, else
     /// out/experiments/<name>].
     #[arg(long)]
@@ -106,6 +110,7 @@ pub fn run(args: Args) -> Result<()> {
         dry_run: args.dry_run,
         report_only: args.report_only,
         ignore_recorded: args.ignore_recorded,
+        only: args.only.clone(),
         command: format!("dtpipe experiment {}", args.file.display()),
     };
     let mut log = |line: &str| eprintln!("{line}");

@@ -104,6 +104,11 @@ pub struct Args {
     /// --config a table, `oversample = { ph = 10 }` [default: none].
     #[arg(long, value_parser = parse_oversample_arg)]
     oversample: Option<BTreeMap<String, u32>>,
+    /// Keep an exponential moving average of the weights with this decay (e.g. 0.999, about
+    /// the last 1000 steps) and make it the policy: validation, the `best` checkpoint and the
+    /// export use it; 0 turns it off [default: 0].
+    #[arg(long)]
+    ema_decay: Option<f64>,
     /// cpu, cuda or cuda:N [default: cpu].
     #[arg(long)]
     device: Option<String>,
@@ -170,6 +175,8 @@ struct FileArgs {
     #[serde(alias = "filter_top")]
     filter_top: Option<f64>,
     oversample: Option<BTreeMap<String, u32>>,
+    #[serde(alias = "ema_decay")]
+    ema_decay: Option<f64>,
     device: Option<String>,
     threads: Option<usize>,
 }
@@ -332,6 +339,7 @@ fn train_config(args: &Args, file: &FileArgs, base: &TrainConfig) -> TrainConfig
             .clone()
             .or(file.oversample.clone())
             .unwrap_or(b.oversample.clone()),
+        ema_decay: args.ema_decay.or(file.ema_decay).unwrap_or(b.ema_decay),
         ..b
     }
 }
@@ -635,6 +643,7 @@ mod tests {
             ("--shuffle-buffer", d.shuffle_buffer.to_string()),
             ("--filter-top", d.filter_top.to_string()),
             ("--oversample", "none".to_string()),
+            ("--ema-decay", d.ema_decay.to_string()),
         ] {
             let at = help
                 .find(&format!("{flag} <"))

@@ -356,6 +356,11 @@ pub struct TrainConfig {
     /// dropping any window of the others; empty for the data as it is.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub oversample: BTreeMap<String, u32>,
+    /// Decay of an exponential moving average of the weights (0: none). With it, the policy a
+    /// checkpoint holds (`model.*`: what validation scores, `best` picks and the export reads)
+    /// is the average, not the last iterate; see [`TrainConfig::ema_decay_at`].
+    #[serde(default)]
+    pub ema_decay: f64,
 }
 
 impl Default for TrainConfig {
@@ -381,6 +386,7 @@ impl Default for TrainConfig {
             max_valid_windows: 8192,
             filter_top: 0.1,
             oversample: BTreeMap::new(),
+            ema_decay: 0.0,
         }
     }
 }
@@ -402,6 +408,12 @@ impl TrainConfig {
         if self.prefetch == 0 {
             bail!("prefetch must be at least 1");
         }
+        if !(0.0..1.0).contains(&self.ema_decay) {
+            bail!(
+                "ema_decay = {} is not in [0, 1) (0 turns the weight average off)",
+                self.ema_decay
+            );
+        }
         check_oversample(&self.oversample)
     }
 
@@ -419,6 +431,14 @@ impl TrainConfig {
                 self.lr * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
             }
         }
+    }
+
+    /// The weight average's decay after `updates` optimizer steps: `ema_decay`, ramped in as
+    /// min(ema_decay, (1 + t) / (10 + t)) so that the first steps' weights (the random
+    /// initialization) do not linger in the average (TensorFlow's `num_updates` rule).
+    pub fn ema_decay_at(&self, updates: u64) -> f64 {
+        let t = updates as f64;
+        self.ema_decay.min((1.0 + t) / (10.0 + t))
     }
 }
 
@@ -528,6 +548,30 @@ mod tests {
         assert!((c.lr_at(0) - 1.0).abs() < 1e-12);
         assert!((c.lr_at(5) - 0.5).abs() < 1e-12);
         assert!(c.lr_at(10).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_weight_average_ramps_in_and_is_checked() {
+        let c = TrainConfig {
+            ema_decay: 0.999,
+            ..TrainConfig::default()
+        };
+        assert!((c.ema_decay_at(0) - 0.1).abs() < 1e-12);
+        assert!((c.ema_decay_at(90) - 0.91).abs() < 1e-12);
+        assert_eq!(c.ema_decay_at(1_000_000), 0.999);
+        c.validate().unwrap();
+        for bad in [1.0, -0.1, f64::NAN] {
+            let c = TrainConfig {
+                ema_decay: bad,
+                ..TrainConfig::default()
+            };
+            assert!(c.validate().is_err(), "{bad}");
+        }
+        // Runs written before the average existed have none.
+        let mut old = serde_json::to_value(TrainConfig::default()).unwrap();
+        old.as_object_mut().unwrap().remove("ema_decay");
+        let old: TrainConfig = serde_json::from_value(old).unwrap();
+        assert_eq!(old.ema_decay, 0.0);
     }
 
     #[test]

@@ -6,6 +6,7 @@
 //! ```text
 //! <run>/config.json                    RunConfig: rebuilds the model; names the data it came from
 //! <run>/checkpoints/last.safetensors   weights + AdamW moments + trainer state, every N steps
+//!                                      (with --ema-decay: the averaged weights and the iterate)
 //! <run>/checkpoints/best.safetensors   the same, at the best validation loss so far
 //! <run>/checkpoints/step-N.safetensors the same, kept at every `keep_every` steps (if set)
 //! <run>/metrics.jsonl                  one JSON object per logged step
@@ -29,8 +30,13 @@ pub const CONFIG_FILE: &str = "config.json";
 pub const METRICS_FILE: &str = "metrics.jsonl";
 pub const PLOT_FILE: &str = "loss.png";
 pub const CHECKPOINT_DIR: &str = "checkpoints";
-/// Prefix of the model's weights inside a checkpoint (the optimizer's are `adamw.*`).
+/// Prefix of the policy's weights inside a checkpoint (the optimizer's are `adamw.*`): what
+/// validation scores, what `best` is chosen by, what the export and `load_run_model` read. With
+/// a weight average (`train.ema_decay` > 0) these are the average.
 pub const MODEL_PREFIX: &str = "model.";
+/// Prefix of the optimizer's own iterate inside a checkpoint of a run with a weight average
+/// (absent otherwise, where it is `model.*`): what a resumed run continues from.
+pub const ITERATE_PREFIX: &str = "iterate.";
 /// The trainer's step counter inside a checkpoint (i64).
 pub const STEP_TENSOR: &str = "trainer.step";
 

@@ -33,6 +33,8 @@ pub struct RunOptions {
     /// Do not take finished runs from the results directory's `results.json`: run every stage
     /// the work directory lacks, and replace the record.
     pub ignore_recorded: bool,
+    /// Run only the rows (methods) of these names; empty: every row.
+    pub only: Vec<String>,
     /// The command line that runs the experiment, for the results' header.
     pub command: String,
 }
@@ -237,12 +239,18 @@ struct Runner<'a> {
     ready: BTreeSet<PathBuf>,
     /// Stages executed in this invocation.
     executed: usize,
+    /// The rows to run ([`RunOptions::only`]).
+    only: &'a [String],
     /// The command line for the results' header.
     command: &'a str,
     log: &'a mut dyn FnMut(&str),
 }
 
 impl Runner<'_> {
+    fn selected(&self, run: &RunPlan) -> bool {
+        self.only.is_empty() || self.only.contains(&run.method)
+    }
+
     /// Runs `invocation` unless `output` exists; `Ok(false)` when interrupted.
     fn stage(&mut self, what: &str, output: &Path, invocation: &Invocation) -> Result<bool> {
         if self.ready.contains(output) {
@@ -408,6 +416,10 @@ impl Runner<'_> {
                 run.method,
                 run.seed
             ));
+            if !self.selected(run) {
+                (self.log)(&format!("skipped  {} (not named by --only)", run.name));
+                continue;
+            }
             if self.recorded.run(plan, run).is_some() {
                 (self.log)(&format!(
                     "recorded {} (trained and evaluated: {})",
@@ -454,7 +466,9 @@ impl Runner<'_> {
         }
         if let Some(sweep) = plan.sweep_settings() {
             let partial = results::gather(plan, &self.timings, self.recorded)?;
-            if let Some((run, step)) = results::sweep_choice(plan, &partial) {
+            if let Some((run, step)) = results::sweep_choice(plan, &partial)
+                && self.selected(run)
+            {
                 let live = read_report(&plan.report_path(run, step, &sweep))?.is_some();
                 if !live && self.recorded.sweep(plan, run, step).is_some() {
                     (self.log)(&format!(
@@ -546,6 +560,20 @@ pub fn run(
     opts: &RunOptions,
     log: &mut dyn FnMut(&str),
 ) -> Result<(Outcome, Option<ExperimentResults>)> {
+    for name in &opts.only {
+        if !plan.experiment.method.iter().any(|m| &m.name == name) {
+            let names: Vec<&str> = plan
+                .experiment
+                .method
+                .iter()
+                .map(|m| m.name.as_str())
+                .collect();
+            bail!(
+                "--only `{name}`: the experiment has no such method (its methods: {})",
+                names.join(", ")
+            );
+        }
+    }
     std::fs::create_dir_all(&plan.work)
         .with_context(|| format!("cannot create {}", plan.work.display()))?;
     let mut timings = Timings::load(&plan.work)?;
@@ -595,6 +623,7 @@ pub fn run(
         recorded: &recorded,
         ready: BTreeSet::new(),
         executed: 0,
+        only: &opts.only,
         command: &opts.command,
         log,
     };

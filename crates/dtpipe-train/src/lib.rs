@@ -8,6 +8,7 @@
 //! This is the only crate that links libtorch. It does not read HDF5, run simulators or export
 //! ONNX graphs; the runtime that deploys a trained policy does not depend on it.
 
+pub mod average;
 pub mod data;
 pub mod model;
 pub mod optim;

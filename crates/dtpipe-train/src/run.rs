@@ -11,13 +11,14 @@ use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 pub use dtpipe_core::run::{
-    CHECKPOINT_DIR, CONFIG_FILE, DataInfo, METRICS_FILE, MODEL_PREFIX, MetricsRow, PLOT_FILE,
-    RUN_FORMAT, RUN_FORMAT_VERSION, RunConfig, STEP_TENSOR, checkpoint_path, kept_checkpoint,
-    read_metrics,
+    CHECKPOINT_DIR, CONFIG_FILE, DataInfo, ITERATE_PREFIX, METRICS_FILE, MODEL_PREFIX, MetricsRow,
+    PLOT_FILE, RUN_FORMAT, RUN_FORMAT_VERSION, RunConfig, STEP_TENSOR, checkpoint_path,
+    kept_checkpoint, read_metrics,
 };
 use dtpipe_core::{replace_atomically, write_atomic};
 use tch::{Kind, Tensor, nn};
 
+use crate::average::WeightAverage;
 use crate::optim::AdamW;
 
 /// Trainer progress saved with the weights.
@@ -35,17 +36,25 @@ pub fn model_tensors(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
     named
 }
 
-/// Writes weights, optimizer state and trainer state to `path` atomically.
+/// Writes weights, optimizer state and trainer state to `path` atomically. With a weight
+/// average, the average is the policy (`model.*`) and the weights of `vs` the iterate
+/// (`iterate.*`).
 pub fn save_checkpoint(
     path: &Path,
     vs: &nn::VarStore,
+    average: Option<&WeightAverage>,
     optimizer: &AdamW,
     state: TrainerState,
 ) -> Result<()> {
-    let mut named: Vec<(String, Tensor)> = model_tensors(vs)
-        .into_iter()
-        .map(|(n, t)| (format!("{MODEL_PREFIX}{n}"), t.to_device(tch::Device::Cpu)))
-        .collect();
+    let cpu = |t: &Tensor| t.to_device(tch::Device::Cpu);
+    let mut named: Vec<(String, Tensor)> = Vec::new();
+    for (n, t) in model_tensors(vs) {
+        let policy = average.and_then(|a| a.get(&n)).unwrap_or(&t);
+        named.push((format!("{MODEL_PREFIX}{n}"), cpu(policy)));
+        if average.is_some() {
+            named.push((format!("{ITERATE_PREFIX}{n}"), cpu(&t)));
+        }
+    }
     named.extend(
         optimizer
             .state()
@@ -70,15 +79,27 @@ pub fn read_checkpoint(path: &Path) -> Result<HashMap<String, Tensor>> {
     Ok(tensors.into_iter().collect())
 }
 
-/// Copies a checkpoint's `model.*` tensors into `vs`; every variable must be there, same shape.
+/// Copies a checkpoint's `model.*` tensors (the policy) into `vs`; every variable must be
+/// there, same shape.
 pub fn load_model_weights(
     vs: &mut nn::VarStore,
     tensors: &HashMap<String, Tensor>,
     path: &Path,
 ) -> Result<()> {
+    load_weights(vs, tensors, MODEL_PREFIX, path)
+}
+
+/// Copies a checkpoint's `prefix`-named tensors into `vs` (`model.` for the policy,
+/// `iterate.` for the optimizer's weights of a run with an average).
+pub fn load_weights(
+    vs: &mut nn::VarStore,
+    tensors: &HashMap<String, Tensor>,
+    prefix: &str,
+    path: &Path,
+) -> Result<()> {
     tch::no_grad(|| -> Result<()> {
         for (name, mut var) in model_tensors(vs) {
-            let key = format!("{MODEL_PREFIX}{name}");
+            let key = format!("{prefix}{name}");
             let saved = tensors
                 .get(&key)
                 .with_context(|| format!("{}: no tensor `{key}`", path.display()))?;

@@ -11,14 +11,16 @@ use dtpipe_dataset::{MANIFEST_FILE, Manifest, sha256_file};
 use indicatif::{ProgressBar, ProgressStyle};
 use tch::{Device, Kind, Tensor, nn};
 
+use crate::average::WeightAverage;
 use crate::data::{Batch, DataPlan, EpisodeFilter, Loader, derive_seed, load_valid};
 use crate::model::DecisionTransformer;
 use crate::optim::AdamW;
 use crate::plot::plot_losses;
 use crate::run::{
-    CHECKPOINT_DIR, CONFIG_FILE, DataInfo, MetricsLog, MetricsRow, PLOT_FILE, RUN_FORMAT,
-    RUN_FORMAT_VERSION, RunConfig, TrainerState, checkpoint_path, kept_checkpoint,
-    load_model_weights, load_trainer_state, read_checkpoint, read_metrics, save_checkpoint,
+    CHECKPOINT_DIR, CONFIG_FILE, DataInfo, ITERATE_PREFIX, MODEL_PREFIX, MetricsLog, MetricsRow,
+    PLOT_FILE, RUN_FORMAT, RUN_FORMAT_VERSION, RunConfig, TrainerState, checkpoint_path,
+    kept_checkpoint, load_model_weights, load_trainer_state, load_weights, read_checkpoint,
+    read_metrics, save_checkpoint,
 };
 use dtpipe_core::config::{
     HeadKind, Method, ModelConfig, Normalization, Preset, TrainConfig, input_mask,
@@ -474,6 +476,7 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
         train_cfg.eps,
         train_cfg.weight_decay,
     );
+    let mut average = (train_cfg.ema_decay > 0.0).then(|| WeightAverage::new(&vs));
     let mut state = TrainerState {
         step: 0,
         best_val_loss: f64::INFINITY,
@@ -493,7 +496,20 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
         .with_context(|| format!("cannot create {}", run.display()))?;
     if let Some(path) = &resume_from {
         let tensors = read_checkpoint(path)?;
-        load_model_weights(&mut vs, &tensors, path)?;
+        match &mut average {
+            // The optimizer continues its own weights; the policy is the average.
+            Some(average) => {
+                load_weights(&mut vs, &tensors, ITERATE_PREFIX, path).with_context(|| {
+                    format!(
+                        "the run averages its weights (ema_decay {}) but its checkpoint has no \
+                         iterate",
+                        train_cfg.ema_decay
+                    )
+                })?;
+                average.load(&tensors, MODEL_PREFIX, path)?;
+            }
+            None => load_model_weights(&mut vs, &tensors, path)?,
+        }
         optimizer.load_state(&tensors)?;
         state = load_trainer_state(&tensors, path)?;
         if train_cfg.steps < state.step {
@@ -615,6 +631,9 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
         let mut grads = optimizer.gradients(&loss);
         let grad_norm = AdamW::clip_grad_norm(&mut grads, train_cfg.grad_clip);
         optimizer.step(&mut grads, lr);
+        if let Some(average) = &mut average {
+            average.update(train_cfg.ema_decay_at(state.step + 1));
+        }
         let loss_value = loss.double_value(&[]);
         if !loss_value.is_finite() {
             bail!(
@@ -639,12 +658,17 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
         let stopping = !finished && (stop_now || state.step == until);
         let mut val_loss = None;
         if state.step.is_multiple_of(train_cfg.eval_every) || finished {
-            val_loss = validation_loss(&model, &valid, train_cfg.batch, device);
+            let score = || validation_loss(&model, &valid, train_cfg.batch, device);
+            val_loss = match &average {
+                Some(average) => average.with_average_weights(score),
+                None => score(),
+            };
             if let Some(v) = val_loss
                 && v < state.best_val_loss
             {
                 state.best_val_loss = v;
-                save_checkpoint(&checkpoint_path(run, "best"), &vs, &optimizer, state)?;
+                let best = checkpoint_path(run, "best");
+                save_checkpoint(&best, &vs, average.as_ref(), &optimizer, state)?;
             }
         }
         if state.step.is_multiple_of(train_cfg.log_every)
@@ -668,10 +692,11 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
         }
         if train_cfg.keep_every > 0 && state.step.is_multiple_of(train_cfg.keep_every) {
             let kept = checkpoint_path(run, &kept_checkpoint(state.step));
-            save_checkpoint(&kept, &vs, &optimizer, state)?;
+            save_checkpoint(&kept, &vs, average.as_ref(), &optimizer, state)?;
         }
         if state.step.is_multiple_of(train_cfg.checkpoint_every) || finished || stopping {
-            save_checkpoint(&checkpoint_path(run, "last"), &vs, &optimizer, state)?;
+            let last = checkpoint_path(run, "last");
+            save_checkpoint(&last, &vs, average.as_ref(), &optimizer, state)?;
             let rows = read_metrics(run)?;
             plot_losses(
                 &rows,

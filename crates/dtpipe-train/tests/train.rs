@@ -45,7 +45,9 @@ fn weights(run: &Path) -> Vec<(String, Vec<f32>)> {
     let tensors = run::read_checkpoint(&run::checkpoint_path(run, "last")).unwrap();
     let mut out: Vec<(String, Vec<f32>)> = tensors
         .into_iter()
-        .filter(|(n, _)| n.starts_with("model.") || n.starts_with("adamw."))
+        .filter(|(n, _)| {
+            n.starts_with("model.") || n.starts_with("iterate.") || n.starts_with("adamw.")
+        })
         .map(|(n, t)| {
             let v = Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1)).unwrap();
             (n, v)
@@ -72,10 +74,15 @@ fn checkpoint_step(run: &Path, name: &str) -> u64 {
 }
 
 fn checkpoint_weights(run: &Path, name: &str) -> Vec<(String, Vec<f32>)> {
+    prefixed_weights(run, name, "model.")
+}
+
+/// A checkpoint's tensors named `prefix*`, prefix kept, in name order.
+fn prefixed_weights(run: &Path, name: &str, prefix: &str) -> Vec<(String, Vec<f32>)> {
     let tensors = run::read_checkpoint(&run::checkpoint_path(run, name)).unwrap();
     let mut out: Vec<(String, Vec<f32>)> = tensors
         .into_iter()
-        .filter(|(n, _)| n.starts_with("model."))
+        .filter(|(n, _)| n.starts_with(prefix))
         .map(|(n, t)| (n, Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()))
         .collect();
     out.sort_by(|a, b| a.0.cmp(&b.0));
@@ -227,6 +234,127 @@ fn same_seed_same_curve_and_resume_is_exact() {
     other.train.seed = 1;
     train(&other).unwrap();
     assert_ne!(train_losses(&other.out)[0], train_losses(&straight.out)[0]);
+}
+
+/// `--ema-decay`: the optimizer's iterate is the run without an average, step for step; the
+/// policy (`model.*`) is the average of the iterates by the documented rule; validation scores
+/// the average; a pause resumes to the same average, iterate and moments.
+#[test]
+fn a_weight_average_is_the_policy_and_resumes_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = common::dataset(tmp.path(), 8, 20, &[3], false);
+    let run = |name: &str, ema: f64| {
+        let mut o = options(&data, tmp.path().join(name), Method::Dt, 3, 30);
+        o.train.ema_decay = ema;
+        o.train.eval_every = 10;
+        o.train.keep_every = 1;
+        o
+    };
+    let plain = run("plain", 0.0);
+    train(&plain).unwrap();
+    let averaged = run("averaged", 0.5);
+    train(&averaged).unwrap();
+
+    let strip = |v: Vec<(String, Vec<f32>)>, prefix: &str| -> Vec<(String, Vec<f32>)> {
+        v.into_iter()
+            .map(|(n, w)| (n[prefix.len()..].to_string(), w))
+            .collect()
+    };
+    let iterate = strip(
+        prefixed_weights(&averaged.out, "last", "iterate."),
+        "iterate.",
+    );
+    let policy = strip(checkpoint_weights(&averaged.out, "last"), "model.");
+    assert_eq!(
+        iterate,
+        strip(checkpoint_weights(&plain.out, "last"), "model.")
+    );
+    assert_eq!(
+        prefixed_weights(&averaged.out, "last", "adamw."),
+        prefixed_weights(&plain.out, "last", "adamw.")
+    );
+    assert!(prefixed_weights(&plain.out, "last", "iterate.").is_empty());
+
+    // The average by hand: from the average's own value after step 1 (it holds the
+    // initialization, which no checkpoint keeps), the plain run's weights after each later step
+    // folded in. A decay of 0.5 takes the ramp until step 8 and the cap after it.
+    let config = RunConfig::load(&averaged.out).unwrap().train;
+    let step_weights = |n: u64| {
+        strip(
+            checkpoint_weights(&plain.out, &format!("step-{n}")),
+            "model.",
+        )
+    };
+    let mut by_hand: Vec<(String, Vec<f64>)> =
+        strip(checkpoint_weights(&averaged.out, "step-1"), "model.")
+            .into_iter()
+            .map(|(n, w)| (n, w.iter().map(|&x| x as f64).collect()))
+            .collect();
+    for n in 2..=30u64 {
+        let d = config.ema_decay_at(n);
+        for ((_, avg), (_, w)) in by_hand.iter_mut().zip(step_weights(n)) {
+            for (a, x) in avg.iter_mut().zip(w) {
+                *a = d * *a + (1.0 - d) * x as f64;
+            }
+        }
+    }
+    let mut largest = 0.0f64;
+    let mut moved = false;
+    for ((name, want), (pname, got)) in by_hand.iter().zip(&policy) {
+        assert_eq!(name, pname);
+        for (w, g) in want.iter().zip(got) {
+            largest = largest.max((w - *g as f64).abs());
+        }
+    }
+    for ((_, p), (_, i)) in policy.iter().zip(&iterate) {
+        moved |= p != i;
+    }
+    assert!(
+        largest < 1e-5,
+        "the policy is {largest} from the average by hand"
+    );
+    assert!(moved, "the average equals the iterate");
+
+    // Same training losses (the iterate is the plain run's), other validation losses (scored
+    // on the average).
+    let rows = |o: &TrainOptions| metric_rows(&o.out);
+    let (a, b) = (rows(&plain), rows(&averaged));
+    assert_eq!(
+        a.iter().map(|r| (r.0, r.1)).collect::<Vec<_>>(),
+        b.iter().map(|r| (r.0, r.1)).collect::<Vec<_>>()
+    );
+    let vals = |rows: &[(u64, f64, Option<f64>, f64, f64)]| -> Vec<f64> {
+        rows.iter().filter_map(|r| r.2).collect()
+    };
+    assert_eq!(vals(&a).len(), 3);
+    assert_ne!(vals(&a), vals(&b));
+
+    // Paused at 15 and resumed: the same average, iterate and moments as the unbroken run.
+    let mut paused = run("paused", 0.5);
+    paused.pause_at = Some(15);
+    train(&paused).unwrap();
+    let mut rest = run("paused", 0.5);
+    rest.resume = true;
+    train(&rest).unwrap();
+    assert_eq!(weights(&paused.out), weights(&averaged.out));
+    assert_eq!(
+        checkpoint_weights(&paused.out, "best"),
+        checkpoint_weights(&averaged.out, "best")
+    );
+
+    // The policy a run hands on is the average.
+    let (_c, vs, _m) = load_run_model(&averaged.out, "last", Device::Cpu).unwrap();
+    let mut loaded: Vec<(String, Vec<f32>)> = vs
+        .variables()
+        .into_iter()
+        .map(|(n, t)| (n, Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()))
+        .collect();
+    loaded.sort_by(|a, b| a.0.cmp(&b.0));
+    assert_eq!(loaded, policy);
+
+    let mut bad = run("bad", 1.0);
+    bad.train.steps = 5;
+    assert!(error_of(&bad).contains("ema_decay"));
 }
 
 #[test]
