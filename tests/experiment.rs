@@ -256,6 +256,18 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
         !plan.contains("unneeded") && plan.contains("--ema-decay 0.9"),
         "{plan}"
     );
+    // The plan of an `--only` sitting: the named row and its data, no sweep yet.
+    let only = ok(experiment(&file)
+        .args(["--dry-run", "--only", "BC (PH only)"])
+        .output()
+        .unwrap());
+    assert!(
+        only.contains("skipped       dt-3-ema-s0-")
+            && only.contains("todo   0 min  dtpipe train --data")
+            && only.contains("unneeded      dtpipe collect --task lift --tier mg")
+            && !only.contains("sweep 2 targets"),
+        "{only}"
+    );
     let unknown = experiment(&file).args(["--only", "DT-4"]).output().unwrap();
     let said = String::from_utf8_lossy(&unknown.stderr);
     assert!(
@@ -273,6 +285,7 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
             && !grown.contains("collect  mg")
             && grown.contains("run      train    bc-ph-only-s0-")
             && grown.contains("skipped  dt-3-ema-s0-")
+            && grown.contains("skipped  sweep")
             && !grown.contains("train    dt-3-ema-s0-"),
         "{grown}"
     );

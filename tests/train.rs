@@ -78,6 +78,7 @@ fn train_from_a_toml_file_then_resume_with_more_steps() {
         ("--batch", "8"),
         ("--context", "1"),
         ("--oversample", "ph=2"),
+        ("--ema-decay", "0.9"),
     ] {
         let e = dtpipe_err(&["train", "--out", s(&run), "--resume", flag, value]);
         assert!(

@@ -31,7 +31,7 @@ pub struct Args {
     ignore_recorded: bool,
     /// Run only the rows (methods) of these names, e.g. `--only "DT-3, EMA"` (repeatable);
     /// the table still shows every row's finished stages [default: every row, in file order].
-    #[arg(long, value_name = "METHOD", conflicts_with_all = ["dry_run", "report_only"])]
+    #[arg(long, value_name = "METHOD", conflicts_with = "report_only")]
     only: Vec<String>,
     /// Work directory for stage outputs [default: the file's `work`, else
     /// out/experiments/<name>].
@@ -139,9 +139,13 @@ pub fn run(args: Args) -> Result<()> {
         Outcome::Interrupted => {
             eprintln!(
                 "interrupted: finished stages are kept and {} shows them; rerun `dtpipe \
-                 experiment {}` to continue",
+                 experiment {}{}` to continue",
                 dir.join("results.md").display(),
-                args.file.display()
+                args.file.display(),
+                args.only
+                    .iter()
+                    .map(|m| format!(" --only \"{m}\""))
+                    .collect::<String>()
             );
             std::process::exit(130);
         }

@@ -80,8 +80,17 @@ fn inspect_run(path: &std::path::Path) -> Result<()> {
         c.data.valid_episodes
     );
     println!(
-        "  schedule   {} steps, batch {}, lr {:e}, warmup {}, seed {}",
-        c.train.steps, c.train.batch, c.train.lr, c.train.warmup_steps, c.train.seed
+        "  schedule   {} steps, batch {}, lr {:e}, warmup {}, seed {}{}",
+        c.train.steps,
+        c.train.batch,
+        c.train.lr,
+        c.train.warmup_steps,
+        c.train.seed,
+        if c.train.ema_decay > 0.0 {
+            format!("; policy: weight average, decay {}", c.train.ema_decay)
+        } else {
+            String::new()
+        }
     );
     println!("  returns    {}", quantiles(&c.target_returns));
     let rows = read_metrics(path)?;

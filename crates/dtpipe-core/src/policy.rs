@@ -36,6 +36,14 @@ pub struct PolicySchedule {
     pub schedule: Schedule,
     /// The trainer's step at the exported checkpoint, when the checkpoint records it.
     pub checkpoint_step: Option<u64>,
+    /// The weight average's decay when the policy is one (`--ema-decay`); absent: the
+    /// optimizer's own weights.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub ema_decay: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// What a policy's metadata says about it. Serialized (for the Python wheel's `metadata` dict)
@@ -104,6 +112,7 @@ impl PolicyMeta {
                 warmup_steps: t.warmup_steps,
                 schedule: t.schedule,
                 checkpoint_step,
+                ema_decay: t.ema_decay,
             },
             manifest_sha256: config.data.manifest_sha256.clone(),
             opset,

@@ -291,6 +291,7 @@ mod tests {
                 warmup_steps: 0,
                 schedule: dtpipe_core::Schedule::Constant,
                 checkpoint_step: None,
+                ema_decay: 0.0,
             },
             manifest_sha256: String::new(),
             opset: 17,

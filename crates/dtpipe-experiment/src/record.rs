@@ -110,6 +110,25 @@ impl Recorded {
         })
     }
 
+    /// A run an earlier sitting left unfinished, when its record holds curve points (the
+    /// first of the run's own, same length of schedule): the table keeps them until the work
+    /// directory's run has as many. The run itself is not continued from them.
+    pub fn unfinished(&self, plan: &Plan, run: &RunPlan) -> Option<(&SeedResult, [f64; 2])> {
+        let results = self.results.as_ref()?;
+        let seed = results
+            .methods
+            .iter()
+            .flat_map(|m| &m.seeds)
+            .find(|s| s.run == run.name || s.run == run.legacy_name)?;
+        let steps = plan.curve_steps(run);
+        let first_points = seed.curve.len() <= steps.len()
+            && seed.curve.iter().zip(&steps).all(|(p, s)| p.step == *s);
+        (!seed.curve.is_empty() && first_points && seed.steps == run.steps).then(|| {
+            let wall = results.wall_s.get(&seed.run).copied().unwrap_or([0.0; 2]);
+            (seed, wall)
+        })
+    }
+
     /// A source's counts, when recorded for the same collect line (or given file).
     pub fn source(&self, tag: &str, file: &str) -> Option<&SourceResult> {
         self.results
@@ -244,6 +263,41 @@ seed = 2
         assert!(Recorded::load(&p).unwrap().run(&p, &p.runs[0]).is_none());
     }
 
+    /// A fresh checkout keeps the curve so far of a run that an earlier sitting did not finish,
+    /// until the run here has as many points of its own.
+    #[test]
+    fn an_unfinished_run_keeps_its_recorded_curve_points() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = plan(tmp.path(), 3);
+        let mut r = with_first_run_finished(&p);
+        let seed = &mut r.methods[0].seeds[0];
+        seed.trained = false;
+        seed.trained_to = Some(20);
+        seed.finals.clear();
+        seed.curve.truncate(1);
+        let recorded_curve = seed.curve.clone();
+        save(&p, &r);
+        let recorded = Recorded::load(&p).unwrap();
+        assert!(recorded.run(&p, &p.runs[0]).is_none(), "not finished");
+        assert!(recorded.unfinished(&p, &p.runs[0]).is_some());
+        let table = gather(&p, &Timings::default(), &recorded).unwrap();
+        let seed = &table.methods[0].seeds[0];
+        assert_eq!(seed.curve, recorded_curve);
+        assert!(!seed.trained && seed.finals.is_empty());
+        assert_eq!(seed.trained_to, Some(20));
+        assert!(!table.complete);
+        // Points that are not the run's first ones (another curve) are not taken.
+        let mut other = r.clone();
+        other.methods[0].seeds[0].curve[0].step = 7;
+        save(&p, &other);
+        assert!(
+            Recorded::load(&p)
+                .unwrap()
+                .unfinished(&p, &p.runs[0])
+                .is_none()
+        );
+    }
+
     #[test]
     fn a_record_made_under_other_eval_settings_is_not_used() {
         let tmp = tempfile::tempdir().unwrap();
@@ -276,10 +330,10 @@ seed = 2
         assert!(row("DT-3").ends_with("| – |"), "{}", row("DT-3"));
     }
 
-    /// The schedule column says how the learning rate moves and which sources are oversampled,
-    /// so rows that differ only there do not read alike.
+    /// The schedule column says how the learning rate moves, which sources are oversampled and
+    /// whether the policy is a weight average, so rows that differ only there do not read alike.
     #[test]
-    fn the_schedule_column_names_the_decay_and_the_oversampling() {
+    fn the_schedule_column_names_the_decay_the_oversampling_and_the_average() {
         let tmp = tempfile::tempdir().unwrap();
         let base = plan(tmp.path(), 3);
         let mut e = base.experiment.clone();
@@ -292,6 +346,12 @@ seed = 2
             .train
             .insert("oversample".into(), toml::Value::String("ph=4".into()));
         e.method.push(cosine);
+        let mut averaged = e.method[1].clone();
+        averaged.name = "DT-3, EMA".into();
+        averaged
+            .train
+            .insert("ema-decay".into(), toml::Value::Float(0.999));
+        e.method.push(averaged);
         let p = Plan::new(e).unwrap();
         let md = gather(&p, &Timings::default(), &Recorded::none())
             .unwrap()
@@ -311,6 +371,11 @@ seed = 2
             row("DT-3, cosine").contains("warmup 2000, cosine, tiny, oversample ph=4 |"),
             "{}",
             row("DT-3, cosine")
+        );
+        assert!(
+            row("DT-3, EMA").contains("constant, tiny, weight average (EMA 0.999) |"),
+            "{}",
+            row("DT-3, EMA")
         );
     }
 

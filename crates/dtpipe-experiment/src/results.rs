@@ -259,12 +259,18 @@ pub fn gather(plan: &Plan, timings: &Timings, recorded: &Recorded) -> Result<Exp
         let mut row: Option<MethodResult> = None;
         for run in plan.runs.iter().filter(|r| r.method == spec.name) {
             let (mut seed, mut wall) = seed_result(plan, run, timings)?;
-            if !finished(plan, &seed)
-                && let Some((record, recorded_wall)) = recorded.run(plan, run)
-            {
-                (seed, wall) = (record.clone(), recorded_wall);
-                // A record made under the run's legacy name is the run's under this one.
-                seed.run = run.name.clone();
+            if !finished(plan, &seed) {
+                if let Some((record, recorded_wall)) = recorded.run(plan, run) {
+                    (seed, wall) = (record.clone(), recorded_wall);
+                    // A record made under the run's legacy name is the run's under this one.
+                    seed.run = run.name.clone();
+                } else if let Some((record, recorded_wall)) = recorded.unfinished(plan, run)
+                    && record.curve.len() > seed.curve.len()
+                {
+                    // The curve so far of an earlier sitting, until this one's run passes it.
+                    (seed, wall) = (record.clone(), recorded_wall);
+                    seed.run = run.name.clone();
+                }
             }
             wall_s.insert(run.name.clone(), wall);
             complete &= finished(plan, &seed);
@@ -450,6 +456,9 @@ impl ExperimentResults {
             if let Some(oversample) = flag_text(&m.flags, "oversample") {
                 schedule.push_str(&format!(", oversample {oversample}"));
             }
+            if let Some(decay) = flag_text(&m.flags, "ema-decay") {
+                schedule.push_str(&format!(", weight average (EMA {decay})"));
+            }
             // An interrupted training's wall so far is not what the run costs.
             let walls: Vec<f64> = m
                 .seeds
@@ -632,15 +641,23 @@ fn measured_rate(plan: &Plan, run: &RunPlan) -> Result<Option<f64>> {
 
 /// The dry run: every stage, whether it is done, and the CPU time of what is left, from rates
 /// measured by this experiment's finished stages where there are any.
-pub fn estimate(plan: &Plan, _timings: &Timings, recorded: &Recorded) -> Result<Vec<String>> {
+/// The plan's stages, what is done, and the estimated CPU time of the rest; with `only`
+/// (`--only`), of the named rows' runs and the data they need.
+pub fn estimate(
+    plan: &Plan,
+    _timings: &Timings,
+    recorded: &Recorded,
+    only: &[String],
+) -> Result<Vec<String>> {
     let e = &plan.experiment;
     let mut lines = Vec::new();
     let mut total = 0.0;
+    let selected = |r: &RunPlan| only.is_empty() || only.contains(&r.method);
     // Data is needed only by runs the record does not hold.
     let pending: Vec<&RunPlan> = plan
         .runs
         .iter()
-        .filter(|r| recorded.run(plan, r).is_none())
+        .filter(|r| selected(r) && recorded.run(plan, r).is_none())
         .collect();
     let needed = |tag: &str| {
         pending
@@ -667,7 +684,7 @@ pub fn estimate(plan: &Plan, _timings: &Timings, recorded: &Recorded) -> Result<
     for s in &plan.sources {
         match &s.collect {
             Some(inv) if !s.file.exists() && !needed(&s.tag) => lines.push(format!(
-                "unneeded      {} (its runs are recorded)",
+                "unneeded      {} (its runs are recorded or not named by --only)",
                 inv.display()
             )),
             Some(inv) if !s.file.exists() => {
@@ -702,6 +719,10 @@ pub fn estimate(plan: &Plan, _timings: &Timings, recorded: &Recorded) -> Result<
     }
     let eval_secs = |episodes: usize| episodes as f64 * e.eval.horizon as f64 * 0.7 / env_rate;
     for run in &plan.runs {
+        if !selected(run) {
+            lines.push(format!("skipped       {} (not named by --only)", run.name));
+            continue;
+        }
         if recorded.run(plan, run).is_some() {
             lines.push(format!(
                 "recorded      {} ({})",
@@ -769,7 +790,8 @@ pub fn estimate(plan: &Plan, _timings: &Timings, recorded: &Recorded) -> Result<
             finals.saturating_sub(done_finals)
         ));
     }
-    if let Some(sweep) = &e.sweep {
+    let every_row = plan.runs.iter().all(selected);
+    if let Some(sweep) = e.sweep.as_ref().filter(|_| every_row) {
         let n = sweep
             .targets
             .rsplit(':')

@@ -466,9 +466,16 @@ impl Runner<'_> {
         }
         if let Some(sweep) = plan.sweep_settings() {
             let partial = results::gather(plan, &self.timings, self.recorded)?;
-            if let Some((run, step)) = results::sweep_choice(plan, &partial)
-                && self.selected(run)
-            {
+            let every_row = partial
+                .methods
+                .iter()
+                .all(|m| m.seeds.iter().all(|s| results::finished(plan, s)));
+            if !self.only.is_empty() && !every_row {
+                // The best DT of a partial table may not be the table's: the sweep waits.
+                (self.log)("skipped  sweep (rows not named by --only are still to run)");
+                return Ok(true);
+            }
+            if let Some((run, step)) = results::sweep_choice(plan, &partial) {
                 let live = read_report(&plan.report_path(run, step, &sweep))?.is_some();
                 if !live && self.recorded.sweep(plan, run, step).is_some() {
                     (self.log)(&format!(
@@ -606,7 +613,7 @@ pub fn run(
         ));
     }
     if opts.dry_run {
-        for line in crate::results::estimate(plan, &timings, &recorded)? {
+        for line in crate::results::estimate(plan, &timings, &recorded, &opts.only)? {
             log(&line);
         }
         return Ok((Outcome::Planned, None));

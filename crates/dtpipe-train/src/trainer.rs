@@ -499,13 +499,15 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
         match &mut average {
             // The optimizer continues its own weights; the policy is the average.
             Some(average) => {
-                load_weights(&mut vs, &tensors, ITERATE_PREFIX, path).with_context(|| {
-                    format!(
-                        "the run averages its weights (ema_decay {}) but its checkpoint has no \
-                         iterate",
+                if !tensors.keys().any(|k| k.starts_with(ITERATE_PREFIX)) {
+                    bail!(
+                        "{}: the run averages its weights (ema_decay {}) but the checkpoint has \
+                         no `{ITERATE_PREFIX}*` tensors to continue from",
+                        path.display(),
                         train_cfg.ema_decay
-                    )
-                })?;
+                    );
+                }
+                load_weights(&mut vs, &tensors, ITERATE_PREFIX, path)?;
                 average.load(&tensors, MODEL_PREFIX, path)?;
             }
             None => load_model_weights(&mut vs, &tensors, path)?,

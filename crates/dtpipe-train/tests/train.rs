@@ -275,22 +275,28 @@ fn a_weight_average_is_the_policy_and_resumes_exactly() {
     );
     assert!(prefixed_weights(&plain.out, "last", "iterate.").is_empty());
 
-    // The average by hand: from the average's own value after step 1 (it holds the
-    // initialization, which no checkpoint keeps), the plain run's weights after each later step
-    // folded in. A decay of 0.5 takes the ramp until step 8 and the cap after it.
-    let config = RunConfig::load(&averaged.out).unwrap().train;
+    // The average by hand: from the initialization (rebuilt from the run's config and seed, as
+    // the trainer builds it), the plain run's weights after every step folded in. A decay of
+    // 0.5 takes the ramp until step 8 and the cap after it.
+    let run_config = RunConfig::load(&averaged.out).unwrap();
+    let (init, _model) = dtpipe_train::build_model(&run_config, Device::Cpu).unwrap();
+    let config = run_config.train;
     let step_weights = |n: u64| {
         strip(
             checkpoint_weights(&plain.out, &format!("step-{n}")),
             "model.",
         )
     };
-    let mut by_hand: Vec<(String, Vec<f64>)> =
-        strip(checkpoint_weights(&averaged.out, "step-1"), "model.")
-            .into_iter()
-            .map(|(n, w)| (n, w.iter().map(|&x| x as f64).collect()))
-            .collect();
-    for n in 2..=30u64 {
+    let mut by_hand: Vec<(String, Vec<f64>)> = init
+        .variables()
+        .into_iter()
+        .map(|(n, t)| {
+            let w = Vec::<f32>::try_from(t.flatten(0, -1)).unwrap();
+            (n, w.iter().map(|&x| x as f64).collect())
+        })
+        .collect();
+    by_hand.sort_by(|a, b| a.0.cmp(&b.0));
+    for n in 1..=30u64 {
         let d = config.ema_decay_at(n);
         for ((_, avg), (_, w)) in by_hand.iter_mut().zip(step_weights(n)) {
             for (a, x) in avg.iter_mut().zip(w) {
