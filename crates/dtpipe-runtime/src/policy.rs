@@ -352,8 +352,37 @@ impl Policy {
         Ok(())
     }
 
-    /// One plan run on the calling thread (tract's matrix products on `executor`).
+    /// One plan run on the calling thread (tract's matrix products on `executor`). A batch of
+    /// one window runs as two copies of it: tract answers a one-column product with
+    /// matrix-vector kernels whose sums run in another order than the matrix kernels of any
+    /// larger batch (seen on AVX-512 machines), and a window must get the same bits whichever
+    /// batch, or thread's part of one, it is in.
     fn run(&self, plans: &Plans, input: &ForwardInput, executor: &Executor) -> Result<Outputs> {
+        if input.batch != 1 {
+            return self.run_plan(plans, input, executor);
+        }
+        let twice = ForwardInput {
+            batch: 2,
+            seq: input.seq,
+            obs: input.obs.repeat(2),
+            prev_action: input.prev_action.repeat(2),
+            rtg: input.rtg.repeat(2),
+            pad_mask: input.pad_mask.repeat(2),
+        };
+        let mut outputs = self.run_plan(plans, &twice, executor)?;
+        for o in &mut outputs.0 {
+            o.shape[0] = 1;
+            o.data.truncate(o.data.len() / 2);
+        }
+        Ok(outputs)
+    }
+
+    fn run_plan(
+        &self,
+        plans: &Plans,
+        input: &ForwardInput,
+        executor: &Executor,
+    ) -> Result<Outputs> {
         let (b, l) = (input.batch, input.seq);
         let (s, a) = (self.meta.obs_dim, self.meta.action_dim);
         let tensor = |e: TractError| RuntimeError::Usage(format!("bad input shape: {e}"));

@@ -372,9 +372,10 @@ fn fixed_shape_plans_threads_and_the_symbolic_plan_agree() {
         }
     }
     assert!(symbolic.fixed_batch_sizes().is_empty());
-    assert_eq!(fixed.fixed_batch_sizes(), vec![1, 2, 3]);
+    // A single window runs as a batch of two (the policy's batch-of-one rule).
+    assert_eq!(fixed.fixed_batch_sizes(), vec![2, 3]);
     // Two threads cut batches of 2 and 3 into parts of 1 and 2 windows.
-    assert_eq!(two_threads.fixed_batch_sizes(), vec![1, 2]);
+    assert_eq!(two_threads.fixed_batch_sizes(), vec![2]);
 
     // Raw forward passes: a full window runs on a fixed plan, a shorter one on the symbolic one.
     let input = |seq: usize| dtpipe_runtime::ForwardInput {
@@ -433,8 +434,9 @@ fn a_batch_cut_into_uneven_parts_gives_the_whole_batch_rows() {
         pad_mask: (0..b * l).map(|i| i % l > (i / l) % l).collect(),
     };
     let whole = with(1).forward(&input).unwrap();
-    // Part sizes with a plan: 5 windows on 2 threads → 3 + 2, on 3 → 2 + 2 + 1, on 8 → 5 × 1.
-    for (threads, sizes) in [(2, vec![2, 3]), (3, vec![1, 2]), (8, vec![1])] {
+    // Part sizes with a plan: 5 windows on 2 threads → 3 + 2, on 3 → 2 + 2 + 1, on 8 → 5 × 1
+    // (a part of one window runs as two).
+    for (threads, sizes) in [(2, vec![2, 3]), (3, vec![2]), (8, vec![2])] {
         let p = with(threads);
         assert_close(
             &whole,
@@ -457,9 +459,10 @@ fn fixed_shape_plans_stop_at_the_cap_and_zero_threads_are_refused() {
         p.act_batch(&mut eps, &refs).unwrap();
         p.act_batch(&mut eps, &refs).unwrap();
     }
+    // Batch 1 runs on batch 2's plan.
     assert_eq!(
         p.fixed_batch_sizes(),
-        (1..=MAX_FIXED_PLANS).collect::<Vec<_>>()
+        (2..=MAX_FIXED_PLANS + 1).collect::<Vec<_>>()
     );
     let e = Policy::from_bytes_with(
         &common::bytes("gmm", 2),
@@ -481,7 +484,8 @@ fn fixed_shape_plans_stop_at_the_cap_and_zero_threads_are_refused() {
 #[test]
 fn a_batch_steps_each_episode_bit_for_bit_as_alone() {
     let bytes = common::bytes("gmm", 4);
-    for threads in [1, 2] {
+    // Three episodes on two threads: one part holds a single window.
+    for (threads, episodes) in [(1, 4), (2, 4), (2, 3)] {
         let p = Policy::from_bytes_with(
             &bytes,
             PolicyOptions {
@@ -493,9 +497,10 @@ fn a_batch_steps_each_episode_bit_for_bit_as_alone() {
         let prepare = |seed, steps| prepared(&p, seed, steps);
         // Episodes 0, 1, 3 and 7 steps in: windows of 1 to 4 tokens, padded in the batch.
         let mut batch = vec![prepare(0, 0), prepare(1, 1), prepare(2, 3), prepare(3, 7)];
+        batch.truncate(episodes);
         let mut alone = batch.clone();
         for step in 0..4 {
-            let observations: Vec<Vec<f32>> = (0..4).map(|i| obs(10 * i + step)).collect();
+            let observations: Vec<Vec<f32>> = (0..episodes).map(|i| obs(10 * i + step)).collect();
             let refs: Vec<&[f32]> = observations.iter().map(Vec::as_slice).collect();
             let together = p.act_batch(&mut batch, &refs).unwrap();
             for (i, ep) in alone.iter_mut().enumerate() {
