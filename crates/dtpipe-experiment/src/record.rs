@@ -94,39 +94,35 @@ impl Recorded {
 
     /// The run's record, when it holds everything the plan asks of the run.
     pub fn run(&self, plan: &Plan, run: &RunPlan) -> Option<(&SeedResult, [f64; 2])> {
+        let (seed, wall) = self.seed_of(run)?;
+        let curve: Vec<u64> = seed.curve.iter().map(|p| p.step).collect();
+        let finished = crate::results::finished(plan, seed)
+            && seed.steps == run.steps
+            && curve == plan.curve_steps(run);
+        finished.then_some((seed, wall))
+    }
+
+    /// The record of `run` (under its name or its legacy one) and its wall times.
+    fn seed_of(&self, run: &RunPlan) -> Option<(&SeedResult, [f64; 2])> {
         let results = self.results.as_ref()?;
         let seed = results
             .methods
             .iter()
             .flat_map(|m| &m.seeds)
             .find(|s| s.run == run.name || s.run == run.legacy_name)?;
-        let curve: Vec<u64> = seed.curve.iter().map(|p| p.step).collect();
-        let finished = crate::results::finished(plan, seed)
-            && seed.steps == run.steps
-            && curve == plan.curve_steps(run);
-        finished.then(|| {
-            let wall = results.wall_s.get(&seed.run).copied().unwrap_or([0.0; 2]);
-            (seed, wall)
-        })
+        let wall = results.wall_s.get(&seed.run).copied().unwrap_or([0.0; 2]);
+        Some((seed, wall))
     }
 
     /// A run an earlier sitting left unfinished, when its record holds curve points (the
     /// first of the run's own, same length of schedule): the table keeps them until the work
     /// directory's run has as many. The run itself is not continued from them.
     pub fn unfinished(&self, plan: &Plan, run: &RunPlan) -> Option<(&SeedResult, [f64; 2])> {
-        let results = self.results.as_ref()?;
-        let seed = results
-            .methods
-            .iter()
-            .flat_map(|m| &m.seeds)
-            .find(|s| s.run == run.name || s.run == run.legacy_name)?;
+        let (seed, wall) = self.seed_of(run)?;
         let steps = plan.curve_steps(run);
         let first_points = seed.curve.len() <= steps.len()
             && seed.curve.iter().zip(&steps).all(|(p, s)| p.step == *s);
-        (!seed.curve.is_empty() && first_points && seed.steps == run.steps).then(|| {
-            let wall = results.wall_s.get(&seed.run).copied().unwrap_or([0.0; 2]);
-            (seed, wall)
-        })
+        (!seed.curve.is_empty() && first_points && seed.steps == run.steps).then_some((seed, wall))
     }
 
     /// A source's counts, when recorded for the same collect line (or given file).

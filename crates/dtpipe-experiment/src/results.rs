@@ -640,9 +640,8 @@ fn measured_rate(plan: &Plan, run: &RunPlan) -> Result<Option<f64>> {
 }
 
 /// The dry run: every stage, whether it is done, and the CPU time of what is left, from rates
-/// measured by this experiment's finished stages where there are any.
-/// The plan's stages, what is done, and the estimated CPU time of the rest; with `only`
-/// (`--only`), of the named rows' runs and the data they need.
+/// measured by this experiment's finished stages where there are any; with `only` (`--only`),
+/// of the named rows' runs and the data they need.
 pub fn estimate(
     plan: &Plan,
     _timings: &Timings,
@@ -652,7 +651,7 @@ pub fn estimate(
     let e = &plan.experiment;
     let mut lines = Vec::new();
     let mut total = 0.0;
-    let selected = |r: &RunPlan| only.is_empty() || only.contains(&r.method);
+    let selected = |r: &RunPlan| crate::runner::named_by(only, r);
     // Data is needed only by runs the record does not hold.
     let pending: Vec<&RunPlan> = plan
         .runs

@@ -33,7 +33,7 @@ pub struct RunOptions {
     /// Do not take finished runs from the results directory's `results.json`: run every stage
     /// the work directory lacks, and replace the record.
     pub ignore_recorded: bool,
-    /// Run only the rows (methods) of these names; empty: every row.
+    /// Run only the rows (methods) of these names; empty: every row ([`named_by`]).
     pub only: Vec<String>,
     /// The command line that runs the experiment, for the results' header.
     pub command: String,
@@ -246,9 +246,14 @@ struct Runner<'a> {
     log: &'a mut dyn FnMut(&str),
 }
 
+/// Whether `run` is one of the rows `only` names (`--only`; empty names every row).
+pub fn named_by(only: &[String], run: &RunPlan) -> bool {
+    only.is_empty() || only.contains(&run.method)
+}
+
 impl Runner<'_> {
     fn selected(&self, run: &RunPlan) -> bool {
-        self.only.is_empty() || self.only.contains(&run.method)
+        named_by(self.only, run)
     }
 
     /// Runs `invocation` unless `output` exists; `Ok(false)` when interrupted.

@@ -31,13 +31,7 @@ pub struct WeightAverage {
 impl WeightAverage {
     /// Starts the average at the model's current weights.
     pub fn new(vs: &nn::VarStore) -> Self {
-        let mut named: Vec<(String, Tensor)> = vs
-            .variables()
-            .into_iter()
-            .filter(|(_, t)| t.requires_grad())
-            .collect();
-        named.sort_by(|a, b| a.0.cmp(&b.0));
-        let params = named
+        let params = crate::run::trainable_tensors(vs)
             .into_iter()
             .map(|(name, value)| Averaged {
                 average: tch::no_grad(|| value.detach().copy()),

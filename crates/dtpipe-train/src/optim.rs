@@ -38,13 +38,7 @@ pub fn decays(name: &str, value: &Tensor) -> bool {
 impl AdamW {
     /// Every trainable variable of `vs`, in name order (the order never depends on hashing).
     pub fn new(vs: &nn::VarStore, beta1: f64, beta2: f64, eps: f64, weight_decay: f64) -> Self {
-        let mut named: Vec<(String, Tensor)> = vs
-            .variables()
-            .into_iter()
-            .filter(|(_, t)| t.requires_grad())
-            .collect();
-        named.sort_by(|a, b| a.0.cmp(&b.0));
-        let params = named
+        let params = crate::run::trainable_tensors(vs)
             .into_iter()
             .map(|(name, value)| Param {
                 decay: decays(&name, &value),

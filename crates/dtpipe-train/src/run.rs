@@ -36,6 +36,15 @@ pub fn model_tensors(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
     named
 }
 
+/// The variables with gradients (what the optimizer steps and the average follows), in name
+/// order.
+pub fn trainable_tensors(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
+    model_tensors(vs)
+        .into_iter()
+        .filter(|(_, t)| t.requires_grad())
+        .collect()
+}
+
 /// Writes weights, optimizer state and trainer state to `path` atomically. With a weight
 /// average, the average is the policy (`model.*`) and the weights of `vs` the iterate
 /// (`iterate.*`).
