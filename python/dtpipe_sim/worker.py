@@ -42,6 +42,54 @@ ROBOMIMIC_FORCED_KWARGS = {
 ROBOSUITE_ENV_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
 
 
+# The OpenBLAS kernel family every worker uses on x86-64 machines with AVX2 and FMA (see
+# pin_blas_kernels).
+PINNED_OPENBLAS_CORETYPE = "Haswell"
+
+
+def pinned_blas_environment(environ, machine, cpu_flags):
+    """The environment variables to add so that numpy's OpenBLAS picks the same kernels on
+    every x86-64 machine with AVX2 and FMA.
+
+    OpenBLAS chooses its kernels by CPU at load time (on an AVX-512 Xeon or EPYC "SkylakeX" or
+    "Cooperlake", on an AVX2 EPYC "Zen", which runs the Haswell kernels). robosuite's
+    controllers multiply and invert small matrices through it every step, and the kernels sum
+    in different orders: the same episode's states differ from its first step by ULPs that
+    contacts amplify (the same 1500-demo Lift MG collection had 369 successes in earlier
+    sittings, 368 on an AVX-512 EPYC, and 369 on that EPYC with this pin). A value the user set
+    is kept; machines without AVX2 and FMA (which cannot run those kernels) and other
+    architectures get nothing.
+    """
+    if "OPENBLAS_CORETYPE" in environ or machine not in ("x86_64", "AMD64"):
+        return {}
+    if not {"avx2", "fma"} <= set(cpu_flags):
+        return {}
+    return {"OPENBLAS_CORETYPE": PINNED_OPENBLAS_CORETYPE}
+
+
+def _cpu_flags():
+    """The CPU's feature flags from /proc/cpuinfo (empty where there is none)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return line.split(":", 1)[1].split()
+    except OSError:
+        pass
+    return []
+
+
+def pin_blas_kernels():
+    """Sets OPENBLAS_CORETYPE (pinned_blas_environment) before anything loads numpy."""
+    import platform
+
+    if "numpy" in sys.modules:
+        print("dtpipe_sim.worker: numpy was loaded before the BLAS kernels could be pinned",
+              file=sys.stderr)
+        return
+    os.environ.update(pinned_blas_environment(os.environ, platform.machine(), _cpu_flags()))
+
+
 class RequestError(Exception):
     """A request that cannot be served; answered with ok:false and the worker keeps serving."""
 
@@ -503,6 +551,7 @@ def main():
     os.dup2(2, 1)
     sys.stdout = sys.stderr
     os.environ.setdefault("MUJOCO_GL", "disable")
+    pin_blas_kernels()
     stream = FrameStream(sys.stdin.buffer, frames_out)
     trace_dir = os.environ.get("DTPIPE_SIM_TRACE")
     worker = SimWorker(trace=bool(trace_dir))

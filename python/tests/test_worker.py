@@ -312,3 +312,38 @@ def test_can_one_step_replay(can_worker):
         assert np.max(np.abs(np.subtract(step["state"], states[t + 1])[1:])) < REPLAY_TOL
         for key, value in step["obs"].items():
             assert np.max(np.abs(np.subtract(value, next_obs[t][key]))) < 100 * REPLAY_TOL, key
+
+
+# ----- the same episode on any CPU -----------------------------------------------------------
+
+
+def test_the_blas_pin_keeps_the_users_choice_and_needs_avx2_and_fma():
+    from dtpipe_sim.worker import pinned_blas_environment
+
+    flags = ["sse2", "avx", "avx2", "fma", "avx512f"]
+    assert pinned_blas_environment({}, "x86_64", flags) == {"OPENBLAS_CORETYPE": "Haswell"}
+    assert pinned_blas_environment({"OPENBLAS_CORETYPE": "Zen"}, "x86_64", flags) == {}
+    assert pinned_blas_environment({}, "x86_64", ["sse2", "avx"]) == {}
+    assert pinned_blas_environment({}, "aarch64", flags) == {}
+
+
+def test_an_episode_does_not_depend_on_the_machines_blas_kernels():
+    """A worker left to itself steps an episode bit for bit as one told to use OpenBLAS's
+    Haswell kernels (what an AVX2 machine picks by itself). On an AVX-512 machine OpenBLAS
+    would otherwise choose its AVX-512 kernels, and the states differ from the first step."""
+    with open("/proc/cpuinfo") as f:
+        flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    if not {"avx2", "fma"} <= set(flags):
+        pytest.skip("the pin applies to x86-64 machines with AVX2 and FMA")
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_CORETYPE"}
+    runs = []
+    for coretype in (None, "Haswell"):
+        child_env = dict(env, **({"OPENBLAS_CORETYPE": coretype} if coretype else {}))
+        with WorkerClient(env=child_env) as client:
+            client.call("make", task="lift")
+            _, states, _, _, next_obs = rollout(client, 31, 20, np.random.default_rng(5))
+            runs.append((states, next_obs))
+    assert runs[0][0] == runs[1][0]
+    assert runs[0][1] == runs[1][1]
