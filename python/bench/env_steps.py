@@ -24,9 +24,10 @@ def main():
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
-    import numpy as np
+    from dtpipe_sim.worker import SimWorker, pin_blas_kernels
 
-    from dtpipe_sim.worker import SimWorker
+    pin_blas_kernels()  # the worker's BLAS kernels, set before numpy loads
+    import numpy as np
 
     worker = SimWorker()
     worker.op_make({"task": args.task})

@@ -42,6 +42,10 @@ sys.path.insert(0, str(REPO / "python" / "tests"))
 
 from machine import cpu_name  # noqa: E402
 
+from dtpipe_sim.worker import pin_blas_kernels  # noqa: E402
+
+pin_blas_kernels()  # the served worker's BLAS kernels for the in-process loops too
+
 
 def run_traced_eval(args):
     """`dtpipe eval --workers 1` of a tiny DT-3 with its worker tracing: the report's throughput
