@@ -281,6 +281,19 @@ seed = 2
         assert_eq!(seed.curve, recorded_curve);
         assert!(!seed.trained && seed.finals.is_empty());
         assert_eq!(seed.trained_to, Some(20));
+        assert!(seed.earlier_sitting, "marked as an earlier sitting's run");
+        assert!(
+            table
+                .markdown(&p, "dtpipe experiment x.toml")
+                .contains("to step 20 of "),
+            "the runs table says how far it got"
+        );
+        assert!(
+            table
+                .markdown(&p, "dtpipe experiment x.toml")
+                .contains("in an earlier sitting"),
+            "and that it was another sitting's run"
+        );
         assert!(!table.complete);
         // Points that are not the run's first ones (another curve) are not taken.
         let mut other = r.clone();

@@ -80,6 +80,10 @@ pub struct SeedResult {
     /// trained or before it starts.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trained_to: Option<u64>,
+    /// The curve so far of a run an earlier sitting left unfinished, kept from the record: the
+    /// work directory's run of the same settings, if any, is another one, not yet as far.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub earlier_sitting: bool,
     pub curve: Vec<CurvePoint>,
     pub finals: Vec<Evaluated>,
 }
@@ -204,6 +208,7 @@ fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedRes
             steps: run.steps,
             trained,
             trained_to,
+            earlier_sitting: false,
             curve,
             finals,
         },
@@ -270,6 +275,7 @@ pub fn gather(plan: &Plan, timings: &Timings, recorded: &Recorded) -> Result<Exp
                     // The curve so far of an earlier sitting, until this one's run passes it.
                     (seed, wall) = (record.clone(), recorded_wall);
                     seed.run = run.name.clone();
+                    seed.earlier_sitting = true;
                 }
             }
             wall_s.insert(run.name.clone(), wall);
@@ -510,6 +516,9 @@ impl ExperimentResults {
                     s.run,
                     match (s.trained, s.trained_to) {
                         (true, _) => "yes".to_string(),
+                        (false, Some(step)) if s.earlier_sitting => {
+                            format!("to step {step} of {} in an earlier sitting", s.steps)
+                        }
                         (false, Some(step)) => format!("to step {step} of {}", s.steps),
                         (false, None) => "no".to_string(),
                     },
