@@ -67,7 +67,7 @@ def pinned_blas_environment(environ, machine, cpu_flags):
     return {"OPENBLAS_CORETYPE": PINNED_OPENBLAS_CORETYPE}
 
 
-def _cpu_flags():
+def cpu_flags():
     """The CPU's feature flags from /proc/cpuinfo (empty where there is none)."""
     try:
         with open("/proc/cpuinfo") as f:
@@ -87,7 +87,7 @@ def pin_blas_kernels():
         print("dtpipe_sim.worker: numpy was loaded before the BLAS kernels could be pinned",
               file=sys.stderr)
         return
-    os.environ.update(pinned_blas_environment(os.environ, platform.machine(), _cpu_flags()))
+    os.environ.update(pinned_blas_environment(os.environ, platform.machine(), cpu_flags()))
 
 
 class RequestError(Exception):

@@ -1,6 +1,7 @@
 """The worker through its real interface: a subprocess speaking framed JSON."""
 
 import json
+import os
 import select
 import struct
 
@@ -94,8 +95,6 @@ def test_eof_exits_zero_and_close_op_exits_zero():
 
 
 def test_a_traced_worker_writes_the_requests_it_served(tmp_path):
-    import os
-
     env = {**os.environ, "DTPIPE_SIM_TRACE": str(tmp_path)}
     client = WorkerClient(env=env)
     client.call("make", task="lift")
@@ -331,12 +330,10 @@ def test_an_episode_does_not_depend_on_the_machines_blas_kernels():
     """A worker left to itself steps an episode bit for bit as one told to use OpenBLAS's
     Haswell kernels (what an AVX2 machine picks by itself). On an AVX-512 machine OpenBLAS
     would otherwise choose its AVX-512 kernels, and the states differ from the first step."""
-    with open("/proc/cpuinfo") as f:
-        flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
-    if not {"avx2", "fma"} <= set(flags):
-        pytest.skip("the pin applies to x86-64 machines with AVX2 and FMA")
-    import os
+    from dtpipe_sim.worker import cpu_flags
 
+    if not {"avx2", "fma"} <= set(cpu_flags()):
+        pytest.skip("the pin applies to x86-64 machines with AVX2 and FMA")
     env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_CORETYPE"}
     runs = []
     for coretype in (None, "Haswell"):
