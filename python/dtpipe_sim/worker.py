@@ -55,8 +55,8 @@ def pinned_blas_environment(environ, machine, cpu_flags):
     "Cooperlake", on an AVX2 EPYC "Zen", which runs the Haswell kernels). robosuite's
     controllers multiply and invert small matrices through it every step, and the kernels sum
     in different orders: the same episode's states differ from its first step by ULPs that
-    contacts amplify (the same 1500-demo Lift MG collection had 369 successes in earlier
-    sittings, 368 on an AVX-512 EPYC, and 369 on that EPYC with this pin). A value the user set
+    contacts amplify (the same 1500-demo Lift MG collection had 368 successes on an AVX-512
+    EPYC and 369, the count other machines gave, on that EPYC with this pin). A value the user set
     is kept; machines without AVX2 and FMA (which cannot run those kernels) and other
     architectures get nothing.
     """

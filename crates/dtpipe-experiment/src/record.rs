@@ -282,16 +282,13 @@ seed = 2
         assert!(!seed.trained && seed.finals.is_empty());
         assert_eq!(seed.trained_to, Some(20));
         assert!(seed.earlier_sitting, "marked as an earlier sitting's run");
+        let md = table.markdown(&p, "dtpipe experiment x.toml");
         assert!(
-            table
-                .markdown(&p, "dtpipe experiment x.toml")
-                .contains("to step 20 of "),
+            md.contains("to step 20 of "),
             "the runs table says how far it got"
         );
         assert!(
-            table
-                .markdown(&p, "dtpipe experiment x.toml")
-                .contains("in an earlier sitting"),
+            md.contains("in an earlier sitting"),
             "and that it was another sitting's run"
         );
         assert!(!table.complete);

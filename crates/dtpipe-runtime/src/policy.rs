@@ -377,6 +377,7 @@ impl Policy {
         Ok(outputs)
     }
 
+    /// One plan run as given, whatever its batch size.
     fn run_plan(
         &self,
         plans: &Plans,
