@@ -263,38 +263,42 @@ pub fn verify_export(
     let ckpt = checkpoint.to_string_lossy();
     let (config, _vs, model) = dtpipe_train::load_run_model(run, &ckpt, Device::Cpu)?;
     let m = &config.model;
-    tch::manual_seed(0);
     let mut worst = 0.0f64;
     let mut cases = Vec::new();
-    for (seq, lens) in export_cases(m.context) {
-        let windows = random_windows(&config.normalization, m.obs_dim, m.action_dim, seq, &lens)?;
-        let c = compare(&model, &policy, &windows)?;
-        let case_worst = c.worst_overall();
-        if case_worst.relative > TOLERANCE {
-            bail!("verification failed (seq {seq}): tract's {case_worst} > {TOLERANCE:.0e}");
-        }
-        worst = worst.max(case_worst.relative);
-        if check_file.is_some() {
-            let mut tch_out = serde_json::Map::new();
-            for (name, t) in c.reference.named() {
-                tch_out.insert(
-                    name.to_owned(),
-                    json!({"shape": t.size(), "data": to_vec(t)?}),
-                );
+    // The random windows repeat from export to export (and into the check file).
+    dtpipe_train::random::with_seed(0, || -> Result<()> {
+        for (seq, lens) in export_cases(m.context) {
+            let windows =
+                random_windows(&config.normalization, m.obs_dim, m.action_dim, seq, &lens)?;
+            let c = compare(&model, &policy, &windows)?;
+            let case_worst = c.worst_overall();
+            if case_worst.relative > TOLERANCE {
+                bail!("verification failed (seq {seq}): tract's {case_worst} > {TOLERANCE:.0e}");
             }
-            for ((name, data), o) in c.reference_last.iter().zip(&c.outputs_last.0) {
-                tch_out.insert(name.clone(), json!({"shape": o.shape, "data": data}));
+            worst = worst.max(case_worst.relative);
+            if check_file.is_some() {
+                let mut tch_out = serde_json::Map::new();
+                for (name, t) in c.reference.named() {
+                    tch_out.insert(
+                        name.to_owned(),
+                        json!({"shape": t.size(), "data": to_vec(t)?}),
+                    );
+                }
+                for ((name, data), o) in c.reference_last.iter().zip(&c.outputs_last.0) {
+                    tch_out.insert(name.clone(), json!({"shape": o.shape, "data": data}));
+                }
+                let input = &windows.input;
+                cases.push(json!({
+                    "batch": input.batch, "seq": seq,
+                    "obs": input.obs, "prev_action": input.prev_action, "rtg": input.rtg,
+                    "pad_mask": input.pad_mask,
+                    "tch": tch_out,
+                    "tract": outputs_json(c.outputs.0.iter().chain(&c.outputs_last.0)),
+                }));
             }
-            let input = &windows.input;
-            cases.push(json!({
-                "batch": input.batch, "seq": seq,
-                "obs": input.obs, "prev_action": input.prev_action, "rtg": input.rtg,
-                "pad_mask": input.pad_mask,
-                "tch": tch_out,
-                "tract": outputs_json(c.outputs.0.iter().chain(&c.outputs_last.0)),
-            }));
         }
-    }
+        Ok(())
+    })?;
     if let Some(path) = check_file {
         let text = serde_json::to_string(&json!({"tolerance": TOLERANCE, "cases": cases}))?;
         dtpipe_core::write_atomic(path, text.as_bytes())?;

@@ -128,20 +128,22 @@ fn check_parity(run: &Path, opset: i64) {
     let (config, _vs, model) = load_run_model(run, "last", Device::Cpu).unwrap();
     let policy = exported(run, opset);
     let k = config.model.context;
-    tch::manual_seed(3);
     let mut cases: Vec<(usize, Vec<usize>)> = vec![(k, vec![k, 1, k.div_ceil(2), k])];
     if k > 1 {
         cases.push((k - 1, vec![k - 1, 1]));
         cases.push((1, vec![1, 1, 1]));
     }
-    for (seq, lens) in cases {
-        let worst = worst_difference(&config, &model, &policy, seq, &lens);
-        assert!(
-            worst <= TOLERANCE,
-            "{}: opset {opset}, seq {seq}, lens {lens:?}: worst relative difference {worst:.2e}",
-            run.display()
-        );
-    }
+    dtpipe_train::random::with_seed(3, || {
+        for (seq, lens) in cases {
+            let worst = worst_difference(&config, &model, &policy, seq, &lens);
+            assert!(
+                worst <= TOLERANCE,
+                "{}: opset {opset}, seq {seq}, lens {lens:?}: worst relative difference \
+                 {worst:.2e}",
+                run.display()
+            );
+        }
+    });
 }
 
 #[test]

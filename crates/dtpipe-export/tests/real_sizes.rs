@@ -9,7 +9,6 @@
 
 use std::collections::HashMap;
 use std::path::PathBuf;
-use std::sync::Mutex;
 
 use dtpipe_core::run::{DataInfo, ObsKey, RUN_FORMAT, RUN_FORMAT_VERSION, RunConfig};
 use dtpipe_core::{
@@ -112,9 +111,10 @@ fn run_config(config: &ModelConfig, norm: &Normalization) -> RunConfig {
 /// span far more than `exp` can take without the row max subtracted.
 fn check(preset: Preset, k: usize, qkv_gain: f64) {
     // libtorch's generator is per process: one model at a time, so each sees the same draws.
-    static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
-    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    tch::manual_seed(7);
+    dtpipe_train::random::with_seed(7, || check_seeded(preset, k, qkv_gain));
+}
+
+fn check_seeded(preset: Preset, k: usize, qkv_gain: f64) {
     let config = ModelConfig::new(preset, OBS_DIM, ACTION_DIM, k, HeadKind::Gmm);
     let norm = normalization(&config);
     let vs = nn::VarStore::new(Device::Cpu);

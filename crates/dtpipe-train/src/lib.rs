@@ -13,6 +13,7 @@ pub mod data;
 pub mod model;
 pub mod optim;
 pub mod plot;
+pub mod random;
 pub mod run;
 pub mod trainer;
 

@@ -262,10 +262,11 @@ pub fn build_model(
     config: &RunConfig,
     device: Device,
 ) -> Result<(nn::VarStore, DecisionTransformer)> {
-    tch::manual_seed(derive_seed(&[config.train.seed]) as i64);
-    let vs = nn::VarStore::new(device);
-    let model = DecisionTransformer::new(&vs.root(), &config.model, &config.normalization)?;
-    Ok((vs, model))
+    crate::random::with_seed(derive_seed(&[config.train.seed]), || {
+        let vs = nn::VarStore::new(device);
+        let model = DecisionTransformer::new(&vs.root(), &config.model, &config.normalization)?;
+        Ok((vs, model))
+    })
 }
 
 /// Loads a run's model from one of its checkpoints (`last`, `best`, or a path).
@@ -627,9 +628,11 @@ fn train_into(opts: &TrainOptions) -> Result<TrainReport> {
         let (tokens, actions, pad) = tensors(&batch, k, d, a, device);
         let lr = train_cfg.lr_at(state.step);
         // Dropout draws from libtorch's global generator; seeding it per step makes a resumed
-        // run draw what the uninterrupted run would have.
-        tch::manual_seed(derive_seed(&[train_cfg.seed, SEED_DROPOUT, state.step]) as i64);
-        let loss = model.forward(&tokens, &pad, true).loss(&actions, &pad);
+        // run draw what the uninterrupted run would have (the backward pass draws nothing).
+        let dropout_seed = derive_seed(&[train_cfg.seed, SEED_DROPOUT, state.step]);
+        let loss = crate::random::with_seed(dropout_seed, || {
+            model.forward(&tokens, &pad, true).loss(&actions, &pad)
+        });
         let mut grads = optimizer.gradients(&loss);
         let grad_norm = AdamW::clip_grad_norm(&mut grads, train_cfg.grad_clip);
         optimizer.step(&mut grads, lr);

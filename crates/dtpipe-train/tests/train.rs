@@ -534,7 +534,10 @@ fn a_checkpoint_round_trips() {
     train(&opts).unwrap();
     let (_c1, _vs1, m1) = load_run_model(&opts.out, "last", Device::Cpu).unwrap();
     let (_c2, _vs2, m2) = load_run_model(&opts.out, "last", Device::Cpu).unwrap();
-    let x = Tensor::randn([2, 3, 6], (Kind::Float, Device::Cpu));
+    // Through the generator's lock: a bare draw could land between another test's seeding
+    // and its draws.
+    let x =
+        dtpipe_train::random::with_seed(0, || Tensor::randn([2, 3, 6], (Kind::Float, Device::Cpu)));
     let pad = Tensor::zeros([2, 3], (Kind::Bool, Device::Cpu));
     let a = m1.forward(&x, &pad, false).mode();
     let b = m2.forward(&x, &pad, false).mode();
