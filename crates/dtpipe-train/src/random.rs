@@ -3,9 +3,11 @@
 //! libtorch has one global CPU generator per process: dropout, `randn` and parameter
 //! initialization all draw from it. A run repeats (and resumes bit for bit) only if nothing
 //! else draws between its seeding and its draws, so two trainings in one process (threads of a
-//! test binary, a host program training several policies) must take turns. Every seeded draw
-//! of this workspace goes through [`with_seed`], which holds one process-wide lock while it
-//! seeds and draws.
+//! test binary, a host program training several policies) must take turns. The trainer's
+//! seeded draws (initialization, each step's dropout), the export's verification windows and
+//! the tests that share a process with trainings go through [`with_seed`], which holds one
+//! process-wide lock while it seeds and draws. A draw outside it can still land between
+//! another thread's seeding and draws.
 
 use std::sync::{Mutex, PoisonError};
 

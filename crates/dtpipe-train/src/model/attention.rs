@@ -102,10 +102,14 @@ mod tests {
 
     #[test]
     fn fused_attention_equals_the_written_out_formula() {
-        tch::manual_seed(11);
         let vs = nn::VarStore::new(Device::Cpu);
-        let attention = CausalSelfAttention::new(vs.root(), 16, 4, 0.0, 0.0);
-        let x = Tensor::randn([3, 5, 16], (Kind::Float, Device::Cpu));
+        let (attention, x) = crate::random::with_seed(11, || {
+            let attention = CausalSelfAttention::new(vs.root(), 16, 4, 0.0, 0.0);
+            (
+                attention,
+                Tensor::randn([3, 5, 16], (Kind::Float, Device::Cpu)),
+            )
+        });
         let pad = Tensor::from_slice(&[
             false, false, false, false, false, false, false, false, true, true, false, true, true,
             true, true,
