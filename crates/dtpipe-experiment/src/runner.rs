@@ -99,6 +99,25 @@ impl Timings {
     fn add(&mut self, output: &Path, seconds: f64) {
         *self.0.entry(output.display().to_string()).or_default() += seconds;
     }
+
+    /// What the stage that wrote `output` cost: a continued stage (a resumed training) adds to
+    /// the earlier sittings' seconds; one done from the start (its earlier output moved away or
+    /// overwritten) replaces them.
+    fn record(&mut self, output: &Path, seconds: f64, work: Work) {
+        match work {
+            Work::Continues => self.add(output, seconds),
+            Work::FromTheStart => {
+                self.0.insert(output.display().to_string(), seconds);
+            }
+        }
+    }
+}
+
+/// Whether an executed stage continues earlier work on its output or starts it over.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Work {
+    Continues,
+    FromTheStart,
 }
 
 /// Where a run's training stands.
@@ -265,7 +284,7 @@ impl Runner<'_> {
             (self.log)(&format!("done     {what}"));
             true
         } else {
-            self.execute(what, output, invocation)?
+            self.execute(what, output, invocation, Work::FromTheStart)?
         };
         if done {
             self.ready.insert(output.to_path_buf());
@@ -298,7 +317,13 @@ impl Runner<'_> {
         self.stage(&what, &d.dir, &d.invocation)
     }
 
-    fn execute(&mut self, what: &str, output: &Path, invocation: &Invocation) -> Result<bool> {
+    fn execute(
+        &mut self,
+        what: &str,
+        output: &Path,
+        invocation: &Invocation,
+        work: Work,
+    ) -> Result<bool> {
         (self.log)(&format!(
             "run      {what}\n         {}",
             invocation.display()
@@ -313,7 +338,8 @@ impl Runner<'_> {
             .exec
             .run(what, invocation)
             .with_context(|| format!("{what}: `{}` failed", invocation.display()))?;
-        self.timings.add(output, started.elapsed().as_secs_f64());
+        self.timings
+            .record(output, started.elapsed().as_secs_f64(), work);
         self.timings.save(&self.plan.work)?;
         Ok(finished)
     }
@@ -346,7 +372,8 @@ impl Runner<'_> {
             // An interrupted evaluation wrote a partial report ("complete": false).
             eval.args.push("--overwrite".into());
         }
-        self.execute(&what, &report, &eval)
+        // A partial report is redone from its first episode.
+        self.execute(&what, &report, &eval, Work::FromTheStart)
     }
 
     /// Trains `run` up to step `until` of its schedule (pausing there when it is not the end,
@@ -378,7 +405,12 @@ impl Runner<'_> {
                 if overwrite {
                     inv.args.push("--overwrite".into());
                 }
-                self.execute(&format!("{what}{to}"), &out, &pause(inv))
+                self.execute(
+                    &format!("{what}{to}"),
+                    &out,
+                    &pause(inv),
+                    Work::FromTheStart,
+                )
             }
             TrainState::Resume { from } => {
                 let inv = Invocation {
@@ -395,6 +427,7 @@ impl Runner<'_> {
                     &format!("{what}, resumed at step {from}{to}"),
                     &out,
                     &pause(inv),
+                    Work::Continues,
                 )
             }
         }
@@ -655,6 +688,22 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_resumed_stage_adds_its_seconds_and_a_redone_one_replaces_them() {
+        let mut timings = Timings::default();
+        let run = Path::new("w/runs/dt-3-s0-x/config.json");
+        let report = Path::new("w/evals/dt-3-s0-x-step20-eval-0.json");
+        timings.record(run, 10.0, Work::FromTheStart);
+        timings.record(run, 5.0, Work::Continues);
+        timings.record(report, 7.0, Work::FromTheStart);
+        assert_eq!(timings.get(run), Some(15.0));
+        // The training started over (its directory moved away) and the evaluation redone.
+        timings.record(run, 4.0, Work::FromTheStart);
+        timings.record(report, 3.0, Work::FromTheStart);
+        assert_eq!(timings.get(run), Some(4.0));
+        assert_eq!(timings.get(report), Some(3.0));
+    }
 
     #[test]
     fn runs_under_legacy_names_are_renamed_with_their_outputs() {
