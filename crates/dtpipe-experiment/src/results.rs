@@ -1,6 +1,6 @@
 //! What an experiment's outputs say together: per run its learning curve (rollout success at
 //! each kept checkpoint, beside the validation loss) and three numbers on fresh starts (the
-//! checkpoint the curve chose, the last, the best-validation one); per method the first of
+//! checkpoint the curve chose, the last, the best-validation one); per method each of
 //! them pooled over seeds, with its interval; the sweep. Written as `results.md`,
 //! `results.json` and figures, from whatever is finished (a row still running says so).
 
@@ -94,6 +94,25 @@ impl SeedResult {
     }
 }
 
+/// One of a method's three fresh-episode numbers pooled over the seeds that have it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PooledFinal {
+    pub success: Rate,
+    pub seeds: usize,
+    /// The evaluated checkpoint's step in each of those seeds.
+    pub steps: Vec<u64>,
+}
+
+impl PooledFinal {
+    /// `70.5% (step 24000)` for one seed, `68.2% (3 seeds)` for several.
+    fn text(&self) -> String {
+        match self.steps.as_slice() {
+            [step] => format!("{:.1}% (step {step})", 100.0 * self.success.rate),
+            _ => format!("{:.1}% ({} seeds)", 100.0 * self.success.rate, self.seeds),
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MethodResult {
     pub name: String,
@@ -106,6 +125,29 @@ pub struct MethodResult {
     /// The chosen checkpoints' fresh episodes, pooled over the seeds that have them.
     pub selected: Option<Rate>,
     pub selected_seeds: usize,
+}
+
+impl MethodResult {
+    /// `checkpoint`'s (`best rollout`, `last` or `best validation`) fresh episodes, pooled over
+    /// the seeds that have evaluated it; `None` before any has.
+    pub fn pooled_final(&self, checkpoint: &str) -> Option<PooledFinal> {
+        let finals: Vec<&Evaluated> = self
+            .seeds
+            .iter()
+            .filter_map(|s| s.final_of(checkpoint))
+            .collect();
+        if finals.is_empty() {
+            return None;
+        }
+        Some(PooledFinal {
+            success: Rate::new(
+                finals.iter().map(|f| f.success.successes).sum(),
+                finals.iter().map(|f| f.success.episodes).sum(),
+            ),
+            seeds: finals.len(),
+            steps: finals.iter().map(|f| f.step).collect(),
+        })
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -295,16 +337,9 @@ pub fn gather(plan: &Plan, timings: &Timings, recorded: &Recorded) -> Result<Exp
         methods.extend(row);
     }
     for m in &mut methods {
-        let chosen: Vec<&Evaluated> = m
-            .seeds
-            .iter()
-            .filter_map(|s| s.final_of("best rollout"))
-            .collect();
-        if !chosen.is_empty() {
-            let successes = chosen.iter().map(|c| c.success.successes).sum();
-            let episodes = chosen.iter().map(|c| c.success.episodes).sum();
-            m.selected = Some(Rate::new(successes, episodes));
-            m.selected_seeds = chosen.len();
+        if let Some(chosen) = m.pooled_final("best rollout") {
+            m.selected = Some(chosen.success);
+            m.selected_seeds = chosen.seeds;
         }
     }
     let (curve, eval) = settings_json(plan);
@@ -423,9 +458,11 @@ impl ExperimentResults {
             "\n## Results\n\n**ours**: success on {} fresh episodes per training seed (eval seed \
              {}, horizon {}, target return {}, actions sampled) of the checkpoint each run's \
              learning curve chose (most successes over {} episodes on other starts, eval seed \
-             {}, every {} steps); seeds pooled, 95% Wilson interval. **last** and **best val**: \
-             the same fresh episodes on the run's last checkpoint and on its best-validation-loss \
-             checkpoint (first seed). The seed paper's column is its reported success rate.\n\n",
+             {}, every {} steps); seeds pooled, 95% Wilson interval. The interval counts \
+             episodes, not training seeds: **per seed** shows how far the seeds differ. **last** \
+             and **best val**: the same fresh episodes on each run's last checkpoint and on its \
+             best-validation-loss checkpoint, seeds pooled. The seed paper's column is its \
+             reported success rate.\n\n",
             ev.episodes,
             ev.seed,
             ev.horizon,
@@ -446,9 +483,8 @@ impl ExperimentResults {
                 .collect();
             let first = m.seeds.first();
             let other = |label: &str| {
-                first
-                    .and_then(|s| s.final_of(label))
-                    .map(|f| format!("{:.1}% (step {})", 100.0 * f.success.rate, f.step))
+                m.pooled_final(label)
+                    .map(|f| f.text())
                     .unwrap_or_else(|| "–".into())
             };
             let mut schedule = format!(
@@ -820,4 +856,65 @@ pub fn estimate(
         total / 3600.0
     ));
     Ok(lines)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn seed(seed: u64, finals: &[(&str, u64, usize)]) -> SeedResult {
+        SeedResult {
+            seed,
+            run: format!("dt-3-s{seed}"),
+            steps: 24000,
+            trained: true,
+            trained_to: None,
+            earlier_sitting: false,
+            curve: Vec::new(),
+            finals: finals
+                .iter()
+                .map(|&(checkpoint, step, successes)| Evaluated {
+                    checkpoint: checkpoint.into(),
+                    step,
+                    success: Rate::new(successes, 200),
+                    mean_return: 0.0,
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn fresh_episode_numbers_pool_over_the_seeds_that_have_them() {
+        let method = MethodResult {
+            name: "DT-3".into(),
+            paper: None,
+            data: Vec::new(),
+            flags: serde_json::Value::Null,
+            seeds: vec![
+                seed(0, &[("best rollout", 12000, 183), ("last", 24000, 141)]),
+                seed(1, &[("best rollout", 20000, 150), ("last", 24000, 120)]),
+                // Still training: nothing evaluated yet.
+                seed(2, &[]),
+            ],
+            selected: None,
+            selected_seeds: 0,
+        };
+        let last = method.pooled_final("last").unwrap();
+        assert_eq!((last.success.successes, last.success.episodes), (261, 400));
+        assert_eq!((last.seeds, last.steps.clone()), (2, vec![24000, 24000]));
+        assert_eq!(last.text(), "65.2% (2 seeds)");
+        let chosen = method.pooled_final("best rollout").unwrap();
+        assert_eq!(chosen.success, Rate::new(333, 400));
+        assert_eq!(chosen.steps, vec![12000, 20000]);
+        assert!(method.pooled_final("best validation").is_none());
+
+        let alone = MethodResult {
+            seeds: method.seeds[..1].to_vec(),
+            ..method
+        };
+        assert_eq!(
+            alone.pooled_final("last").unwrap().text(),
+            "70.5% (step 24000)"
+        );
+    }
 }
