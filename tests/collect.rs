@@ -4,6 +4,7 @@
 mod common;
 
 use std::collections::BTreeSet;
+use std::os::unix::process::CommandExt;
 use std::path::Path;
 use std::sync::Mutex;
 
@@ -267,6 +268,114 @@ fn mh_masks_and_mg_fixed_length_rollouts() {
         assert!(*a.dones.last().unwrap());
     }
     assert_eq!(file.masks().keys().collect::<Vec<_>>(), ["train", "valid"]);
+}
+
+/// A collection stopped by Ctrl-C keeps its finished parts; the same command then collects only
+/// the rest, and the file equals one collected straight through.
+#[test]
+fn an_interrupted_collection_continues_from_its_finished_parts() {
+    common::require_venv();
+    let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let args = |out: &Path| -> Vec<String> {
+        let mut a: Vec<String> = [
+            "collect",
+            "--task",
+            "lift",
+            "--tier",
+            "mg",
+            "--episodes",
+            "5",
+            "--workers",
+            "1",
+            "--seed",
+            "3",
+            "--part-episodes",
+            "2",
+            "--output",
+        ]
+        .map(String::from)
+        .to_vec();
+        a.push(s(out).to_owned());
+        a
+    };
+    let straight = dir.path().join("straight.hdf5");
+    let stdout = dtpipe_ok(
+        &args(&straight)
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    assert!(!stdout.contains("earlier run"), "{stdout}");
+
+    let resumed = dir.path().join("resumed.hdf5");
+    let parts = dir.path().join(".resumed.hdf5.parts");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_dtpipe"))
+        .args(args(&resumed))
+        .env("DTPIPE_LOG", "warn")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    let started = std::time::Instant::now();
+    // Stop it once its first part (demos 0 and 1 of 150 steps each) is in place.
+    while !parts.join("part-00000.hdf5").exists() {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "finished before its first part"
+        );
+        assert!(started.elapsed().as_secs() < 300, "no part finished");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let status = std::process::Command::new("kill")
+        .args(["-INT", "--", &format!("-{}", child.id())])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    assert!(!child.wait().unwrap().success());
+    assert!(
+        !resumed.exists(),
+        "an interrupted collection leaves no output"
+    );
+    assert!(
+        !parts.join("part-00002.hdf5").exists(),
+        "stopped too late to test resuming"
+    );
+
+    let stdout = dtpipe_ok(
+        &args(&resumed)
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    assert!(
+        stdout.contains("5 lift mg demos") && stdout.contains("of them from the finished parts"),
+        "{stdout}"
+    );
+    assert!(
+        !parts.exists(),
+        "the parts are removed once the file is whole"
+    );
+    let (a, b) = (
+        RobomimicFile::open(&straight).unwrap(),
+        RobomimicFile::open(&resumed).unwrap(),
+    );
+    assert_eq!(a.demo_names(), b.demo_names());
+    assert_eq!(a.demo_names().len(), 5);
+    assert_eq!(a.masks(), b.masks());
+    assert_eq!(a.env_args(), b.env_args());
+    assert_eq!(a.total(), b.total());
+    for demo in a.demo_names() {
+        let (x, y) = (a.read_record(demo).unwrap(), b.read_record(demo).unwrap());
+        assert_eq!(x.actions, y.actions, "{demo}");
+        assert_eq!(x.states, y.states, "{demo}");
+        assert_eq!(x.rewards, y.rewards, "{demo}");
+        assert_eq!(x.dones, y.dones, "{demo}");
+        assert_eq!(x.obs, y.obs, "{demo}");
+        assert_eq!(x.next_obs, y.next_obs, "{demo}");
+        assert_eq!(x.model_file, y.model_file, "{demo}");
+    }
 }
 
 /// Can's grasp and carry are contact-heavy: the steps where a sim rebuilt from the stored XML

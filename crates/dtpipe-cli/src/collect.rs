@@ -1,3 +1,4 @@
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
@@ -16,6 +17,7 @@ use crate::TierArg;
 use dtpipe_robomimic::{DemoRecord, RobomimicFile, RobomimicWriter};
 use indicatif::{ProgressBar, ProgressStyle};
 use ndarray::{Array1, Array2};
+use serde::{Deserialize, Serialize};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -62,6 +64,11 @@ pub struct Args {
     /// Seconds to wait for any one worker answer before the worker counts as hung.
     #[arg(long, default_value_t = 60.0)]
     timeout: f64,
+    /// Demos per resumable part. Finished parts are kept beside the output
+    /// (`.<name>.parts/`) until the whole file is written: the same command run again after an
+    /// interruption continues from the last finished part.
+    #[arg(long, default_value_t = 100)]
+    part_episodes: usize,
     /// Instead of collecting: replay FILE one step at a time and check every step reproduces
     /// the recorded next state (max abs error ≤ 1e-3 on qpos and robot qvel, ≤ 1.0 on free
     /// objects' velocities) and next obs (≤ 1e-2) [default: collect].
@@ -128,6 +135,10 @@ pub fn run(args: Args) -> Result<()> {
     };
     for (_, n, path) in &jobs {
         ensure!(*n >= 1, "--episodes must be at least 1");
+        ensure!(
+            args.part_episodes >= 1,
+            "--part-episodes must be at least 1"
+        );
         if path.exists() && !args.overwrite {
             bail!(
                 "{} already exists (pass --overwrite to replace it)",
@@ -159,6 +170,107 @@ fn progress(n: usize, what: &str) -> ProgressBar {
     bar
 }
 
+/// What a collection's parts were made with: parts made otherwise are not this collection's.
+#[derive(Debug, PartialEq, Serialize, Deserialize)]
+struct PartSettings {
+    dtpipe: String,
+    task: String,
+    tier: String,
+    episodes: usize,
+    seed: u64,
+    horizon: Option<usize>,
+    part_episodes: usize,
+}
+
+/// Counts of collected episodes (one part's, or a whole file's).
+#[derive(Debug, Default, Clone, Copy, Serialize, Deserialize)]
+struct Tally {
+    episodes: usize,
+    steps: usize,
+    successes: usize,
+    /// Failed ph/mh attempts thrown away.
+    discarded: usize,
+    /// Episodes re-run after worker faults.
+    retries: usize,
+}
+
+impl std::ops::AddAssign for Tally {
+    fn add_assign(&mut self, o: Self) {
+        self.episodes += o.episodes;
+        self.steps += o.steps;
+        self.successes += o.successes;
+        self.discarded += o.discarded;
+        self.retries += o.retries;
+    }
+}
+
+/// The finished parts of one collection, in `.<name>.parts/` beside its output: `settings.json`,
+/// and per part `part-NNNNN.hdf5` (a complete robomimic file of the part's demos, under their
+/// final names) and `part-NNNNN.json` (its tally, written before the part is renamed into place,
+/// so a part whose HDF5 exists is finished).
+struct Parts {
+    dir: PathBuf,
+}
+
+impl Parts {
+    /// Opens (or starts) the parts of `output`; parts made with other settings are removed.
+    fn open(output: &Path, settings: &PartSettings) -> Result<Self> {
+        let name = output
+            .file_name()
+            .with_context(|| format!("{} has no file name", output.display()))?;
+        let dir = output.with_file_name(format!(".{}.parts", name.to_string_lossy()));
+        let settings_path = dir.join("settings.json");
+        if dir.exists() {
+            let same = std::fs::read(&settings_path)
+                .ok()
+                .and_then(|b| serde_json::from_slice::<PartSettings>(&b).ok())
+                .is_some_and(|s| &s == settings);
+            if !same {
+                eprintln!(
+                    "removing {}: parts of a collection with other settings",
+                    dir.display()
+                );
+                std::fs::remove_dir_all(&dir)
+                    .with_context(|| format!("cannot remove {}", dir.display()))?;
+            }
+        }
+        if !dir.exists() {
+            std::fs::create_dir_all(&dir)
+                .with_context(|| format!("cannot create {}", dir.display()))?;
+            dtpipe_core::write_atomic(&settings_path, &serde_json::to_vec_pretty(settings)?)
+                .with_context(|| format!("cannot write {}", settings_path.display()))?;
+        }
+        Ok(Self { dir })
+    }
+
+    fn hdf5(&self, part: usize) -> PathBuf {
+        self.dir.join(format!("part-{part:05}.hdf5"))
+    }
+
+    fn tally_path(&self, part: usize) -> PathBuf {
+        self.dir.join(format!("part-{part:05}.json"))
+    }
+
+    /// The tally of `part` if an earlier run finished it.
+    fn finished(&self, part: usize) -> Result<Option<Tally>> {
+        if !self.hdf5(part).exists() {
+            return Ok(None);
+        }
+        let path = self.tally_path(part);
+        let bytes =
+            std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        Ok(Some(serde_json::from_slice(&bytes).with_context(|| {
+            format!("{} is not a part tally", path.display())
+        })?))
+    }
+
+    fn write_tally(&self, part: usize, tally: &Tally) -> Result<()> {
+        let path = self.tally_path(part);
+        dtpipe_core::write_atomic(&path, &serde_json::to_vec_pretty(tally)?)
+            .with_context(|| format!("cannot write {}", path.display()))
+    }
+}
+
 fn collect_file(
     pool: &WorkerPool,
     task: Task,
@@ -168,44 +280,101 @@ fn collect_file(
     args: &Args,
 ) -> Result<()> {
     let specs = collect::plan(task, tier, n, args.horizon)?;
-    let mut writer = RobomimicWriter::create(path, args.overwrite)?;
-    crate::report_stale(writer.stale_removed());
+    let parts = Parts::open(
+        path,
+        &PartSettings {
+            dtpipe: env!("CARGO_PKG_VERSION").into(),
+            task: task.name().into(),
+            tier: tier.name().into(),
+            episodes: n,
+            seed: args.seed,
+            horizon: args.horizon,
+            part_episodes: args.part_episodes,
+        },
+    )?;
     let env_args = dtpipe_envs::robomimic_json(&pool.env().env_args);
-    let retries_before = pool.stats().retries;
     let start = Instant::now();
     let bar = progress(n, &format!("{} {} episodes", task.name(), tier.name()));
-    let (mut steps, mut successes, mut discarded) = (0usize, 0usize, 0usize);
-    pool.run(
-        n,
-        |w, at| collect::run_episode(w, &specs[at.job], args.seed, at.job),
-        |job, ep| {
-            steps += ep.len;
-            successes += usize::from(ep.success());
-            discarded += ep.discarded;
-            writer.write_demo(&record(format!("demo_{job}"), ep)?)?;
-            bar.inc(1);
-            bar.set_message(format!(
-                "successes {successes}, {:.0} steps/s",
-                steps as f64 / start.elapsed().as_secs_f64()
-            ));
-            Ok(())
-        },
-    )
-    .with_context(|| format!("collecting {}", path.display()))?;
+    let (mut total, mut earlier, mut now) = (Tally::default(), Tally::default(), Tally::default());
+    let ranges: Vec<std::ops::Range<usize>> = (0..n)
+        .step_by(args.part_episodes)
+        .map(|a| a..(a + args.part_episodes).min(n))
+        .collect();
+    for (part, range) in ranges.iter().enumerate() {
+        if let Some(tally) = parts.finished(part)? {
+            earlier += tally;
+            total += tally;
+            bar.inc(tally.episodes as u64);
+            continue;
+        }
+        let mut writer = RobomimicWriter::create(parts.hdf5(part), true)?;
+        crate::report_stale(writer.stale_removed());
+        let retries_before = pool.stats().retries;
+        let mut tally = Tally::default();
+        pool.run(
+            range.len(),
+            |w, at| {
+                let job = range.start + at.job;
+                collect::run_episode(w, &specs[job], args.seed, job)
+            },
+            |job, ep| {
+                tally.episodes += 1;
+                tally.steps += ep.len;
+                tally.successes += usize::from(ep.success());
+                tally.discarded += ep.discarded;
+                writer.write_demo(&record(format!("demo_{}", range.start + job), ep)?)?;
+                bar.inc(1);
+                bar.set_message(format!(
+                    "successes {}, {:.0} steps/s",
+                    total.successes + tally.successes,
+                    (now.steps + tally.steps) as f64 / start.elapsed().as_secs_f64()
+                ));
+                Ok(())
+            },
+        )
+        .with_context(|| format!("collecting {}", path.display()))?;
+        tally.retries = pool.stats().retries - retries_before;
+        parts.write_tally(part, &tally)?;
+        writer.finish(&env_args, &BTreeMap::new())?;
+        now += tally;
+        total += tally;
+    }
     bar.finish_and_clear();
+    // The parts' demos, in demo order, into the one file.
+    let mut writer = RobomimicWriter::create(path, args.overwrite)?;
+    crate::report_stale(writer.stale_removed());
+    for part in 0..ranges.len() {
+        let file = RobomimicFile::open(parts.hdf5(part))?;
+        for demo in file.demo_names() {
+            writer.write_demo(&file.read_record(demo)?)?;
+        }
+    }
     let masks = collect::masks(&specs, args.seed);
     let path = writer.finish(&env_args, &masks)?;
+    std::fs::remove_dir_all(&parts.dir)
+        .with_context(|| format!("cannot remove {}", parts.dir.display()))?;
     let secs = start.elapsed().as_secs_f64();
+    let resumed = if earlier.episodes > 0 {
+        format!(
+            "; {} of them from the finished parts of an earlier run",
+            earlier.episodes
+        )
+    } else {
+        String::new()
+    };
     println!(
-        "wrote {}: {n} {} {} demos, {successes} successful, {steps} steps in {secs:.1} s \
-         ({:.0} steps/s with {} workers); {discarded} failed attempts discarded, {} episodes \
-         re-run after worker faults",
+        "wrote {}: {n} {} {} demos, {} successful, {} steps in {secs:.1} s \
+         ({:.0} steps/s with {} workers); {} failed attempts discarded, {} episodes \
+         re-run after worker faults{resumed}",
         path.display(),
         task.name(),
         tier.name(),
-        steps as f64 / secs,
+        total.successes,
+        total.steps,
+        now.steps as f64 / secs,
         pool.workers(),
-        pool.stats().retries - retries_before,
+        total.discarded,
+        total.retries,
     );
     Ok(())
 }
