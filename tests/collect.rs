@@ -270,8 +270,8 @@ fn mh_masks_and_mg_fixed_length_rollouts() {
     assert_eq!(file.masks().keys().collect::<Vec<_>>(), ["train", "valid"]);
 }
 
-/// A collection stopped by Ctrl-C keeps its finished parts; the same command then collects only
-/// the rest, and the file equals one collected straight through.
+/// A collection killed midway keeps its finished parts; the same command then collects only the
+/// rest, and the file equals one collected straight through.
 #[test]
 fn an_interrupted_collection_continues_from_its_finished_parts() {
     common::require_venv();
@@ -328,8 +328,10 @@ fn an_interrupted_collection_continues_from_its_finished_parts() {
         assert!(started.elapsed().as_secs() < 300, "no part finished");
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
+    // The whole group (dtpipe and its env workers), as a crash or an OOM kill would: SIGKILL,
+    // since a process started in the background with SIGINT ignored would not see a Ctrl-C.
     let status = std::process::Command::new("kill")
-        .args(["-INT", "--", &format!("-{}", child.id())])
+        .args(["-KILL", "--", &format!("-{}", child.id())])
         .status()
         .unwrap();
     assert!(status.success());
