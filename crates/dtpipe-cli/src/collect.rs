@@ -133,12 +133,12 @@ pub fn run(args: Args) -> Result<()> {
             )]
         }
     };
+    ensure!(
+        args.part_episodes >= 1,
+        "--part-episodes must be at least 1"
+    );
     for (_, n, path) in &jobs {
         ensure!(*n >= 1, "--episodes must be at least 1");
-        ensure!(
-            args.part_episodes >= 1,
-            "--part-episodes must be at least 1"
-        );
         if path.exists() && !args.overwrite {
             bail!(
                 "{} already exists (pass --overwrite to replace it)",
@@ -295,7 +295,8 @@ fn collect_file(
     let env_args = dtpipe_envs::robomimic_json(&pool.env().env_args);
     let start = Instant::now();
     let bar = progress(n, &format!("{} {} episodes", task.name(), tier.name()));
-    let (mut total, mut earlier, mut now) = (Tally::default(), Tally::default(), Tally::default());
+    // Counts of the parts an earlier run finished and of those this run collects.
+    let (mut earlier, mut now) = (Tally::default(), Tally::default());
     let ranges: Vec<std::ops::Range<usize>> = (0..n)
         .step_by(args.part_episodes)
         .map(|a| a..(a + args.part_episodes).min(n))
@@ -303,7 +304,6 @@ fn collect_file(
     for (part, range) in ranges.iter().enumerate() {
         if let Some(tally) = parts.finished(part)? {
             earlier += tally;
-            total += tally;
             bar.inc(tally.episodes as u64);
             continue;
         }
@@ -326,7 +326,7 @@ fn collect_file(
                 bar.inc(1);
                 bar.set_message(format!(
                     "successes {}, {:.0} steps/s",
-                    total.successes + tally.successes,
+                    earlier.successes + now.successes + tally.successes,
                     (now.steps + tally.steps) as f64 / start.elapsed().as_secs_f64()
                 ));
                 Ok(())
@@ -337,7 +337,6 @@ fn collect_file(
         parts.write_tally(part, &tally)?;
         writer.finish(&env_args, &BTreeMap::new())?;
         now += tally;
-        total += tally;
     }
     bar.finish_and_clear();
     // The parts' demos, in demo order, into the one file.
@@ -354,6 +353,8 @@ fn collect_file(
     std::fs::remove_dir_all(&parts.dir)
         .with_context(|| format!("cannot remove {}", parts.dir.display()))?;
     let secs = start.elapsed().as_secs_f64();
+    let mut total = earlier;
+    total += now;
     let resumed = if earlier.episodes > 0 {
         format!(
             "; {} of them from the finished parts of an earlier run",
