@@ -2,9 +2,11 @@
 //! experiment (two collected Lift sources, BC and DT-3 on the `tiny` preset, a two-point
 //! learning curve rolled out as training reaches it, three final checkpoints, a two-target
 //! sweep) run once straight through, and once interrupted by Ctrl-C and run again: the rerun
-//! skips what was finished and the results equal the straight run's. Then the work directory
-//! goes (a fresh checkout): the committed results stand for the finished runs, and new rows
-//! collect only the data they need, one of them run alone with `--only`.
+//! skips what was finished and the results equal the straight run's; a fresh checkout of the
+//! interrupted moment (its results directory only) continues the paused run from its carried
+//! state to the same results. Then the work directory goes (a fresh checkout): the committed
+//! results stand for the finished runs, and new rows collect only the data they need, one of
+//! them run alone with `--only`.
 
 mod common;
 
@@ -84,6 +86,20 @@ fn results(dir: &Path) -> Value {
     serde_json::from_str(&text).unwrap()
 }
 
+/// Every file under `dir`.
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            out.extend(walk(&path));
+        } else {
+            out.push(path);
+        }
+    }
+    out
+}
+
 fn mtime(path: &Path) -> std::time::SystemTime {
     std::fs::metadata(path).unwrap().modified().unwrap()
 }
@@ -153,7 +169,8 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
         assert!(straight.join("results").join(png).is_file(), "{png}");
     }
 
-    // Again in another directory, stopped by Ctrl-C once the first training has logged.
+    // Again in another directory, stopped by Ctrl-C once the first run's first curve point is
+    // rolled out and its state carried into the results directory.
     let file = write_experiment(&broken);
     let mut child = experiment(&file)
         .stderr(std::process::Stdio::piped())
@@ -161,20 +178,28 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
         .spawn()
         .unwrap();
     let started = Instant::now();
-    let runs = broken.join("work/runs");
+    let carried = broken.join("results/carried");
+    let bc_carry = || -> Option<PathBuf> {
+        std::fs::read_dir(&carried)
+            .ok()?
+            .map(|e| e.unwrap().path())
+            // Not a carry still being written (`.<run>.partial-<pid>`).
+            .find(|p| {
+                let name = p.file_name().unwrap().to_str().unwrap();
+                name.starts_with("bc-s0-") && p.join("carry.json").exists()
+            })
+    };
     loop {
-        let logged = std::fs::read_dir(&runs)
-            .is_ok_and(|mut d| d.any(|e| e.unwrap().path().join("metrics.jsonl").exists()));
-        if logged {
+        if bc_carry().is_some() {
             break;
         }
         assert!(
             child.try_wait().unwrap().is_none(),
-            "finished before any training"
+            "finished before any run was carried"
         );
         assert!(
             started.elapsed() < Duration::from_secs(300),
-            "no training started"
+            "no run carried"
         );
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -194,6 +219,45 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
         .collect();
     assert_eq!(collected.len(), 2, "{collected:?}");
     let before: Vec<_> = collected.iter().map(|p| mtime(p)).collect();
+
+    // What a fresh checkout of this moment would have: the results directory, with the paused
+    // run's state carried (its last checkpoint whole, the curve's choice as weights, the report).
+    let carry_dir = bc_carry().expect("carried");
+    let carry: Value =
+        serde_json::from_str(&std::fs::read_to_string(carry_dir.join("carry.json")).unwrap())
+            .unwrap();
+    let files: Vec<&String> = carry["files"].as_object().unwrap().keys().collect();
+    assert!(
+        carry["step"].as_u64().unwrap() >= 600
+            && files
+                .iter()
+                .any(|f| f.ends_with("checkpoints/last.safetensors"))
+            && files
+                .iter()
+                .any(|f| f.ends_with("checkpoints/step-600.safetensors"))
+            && files.iter().any(|f| f.starts_with("evals/bc-s0-")),
+        "{carry:#}"
+    );
+    let bytes = |f: &str| carry["files"][f]["bytes"].as_u64().unwrap();
+    let (last, kept) = files.iter().fold((0, 0), |(l, k), f| {
+        if f.ends_with("last.safetensors") {
+            (bytes(f), k)
+        } else if f.ends_with("step-600.safetensors") {
+            (l, bytes(f))
+        } else {
+            (l, k)
+        }
+    });
+    assert!(kept * 2 < last, "weights only: {kept} bytes against {last}");
+    let fresh = tmp.path().join("fresh");
+    std::fs::create_dir_all(fresh.join("results")).unwrap();
+    for entry in walk(&broken.join("results")) {
+        let target = fresh
+            .join("results")
+            .join(entry.strip_prefix(broken.join("results")).unwrap());
+        std::fs::create_dir_all(target.parent().unwrap()).unwrap();
+        std::fs::copy(&entry, &target).unwrap();
+    }
 
     // The table of what is finished, without running anything.
     let report = ok(experiment(&file).arg("--report-only").output().unwrap());
@@ -221,6 +285,76 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
     assert_eq!(b["methods"], a["methods"]);
     assert_eq!(b["sweep"], a["sweep"]);
     assert_eq!(b["complete"], true);
+    assert!(!carried.exists(), "a finished experiment keeps no carries");
+
+    // The fresh checkout: the data are collected and preprocessed again (to the same bytes),
+    // the carried run is restored and continues from its checkpoint, and the results are the
+    // straight run's. First two carries it must refuse, before anything is copied.
+    let fresh_file = write_experiment(&fresh);
+    let fresh_carry = fresh
+        .join("results/carried")
+        .join(carry_dir.file_name().unwrap());
+    let failed = |what: &str| {
+        let out = experiment(&fresh_file).output().unwrap();
+        let said = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(!out.status.success() && said.contains(what), "{said}");
+        assert!(
+            said.contains(&fresh_carry.display().to_string()),
+            "names the carry: {said}"
+        );
+        let restored = std::fs::read_dir(fresh.join("work/runs")).is_ok_and(|mut d| {
+            d.any(|e| {
+                e.unwrap()
+                    .file_name()
+                    .to_str()
+                    .unwrap()
+                    .starts_with("bc-s0-")
+            })
+        });
+        assert!(
+            !restored,
+            "a refused carry left files in the work directory"
+        );
+    };
+    // Refused: a carry made on other data (its manifest's sha256 is not this dataset's) ...
+    let carry_json = fresh_carry.join("carry.json");
+    let good = std::fs::read_to_string(&carry_json).unwrap();
+    let sha = carry["manifest_sha256"].as_str().unwrap();
+    std::fs::write(&carry_json, good.replace(sha, &"0".repeat(64))).unwrap();
+    failed("the data differ");
+    std::fs::write(&carry_json, &good).unwrap();
+    // ... and a damaged one (one byte of its last checkpoint changed).
+    let last = walk(&fresh_carry)
+        .into_iter()
+        .find(|p| p.ends_with("checkpoints/last.safetensors"))
+        .unwrap();
+    let whole = std::fs::read(&last).unwrap();
+    let mut damaged = whole.clone();
+    let at = damaged.len() - 1;
+    damaged[at] ^= 1;
+    std::fs::write(&last, &damaged).unwrap();
+    failed("the carry is damaged");
+    std::fs::write(&last, &whole).unwrap();
+    let resumed = ok(experiment(&fresh_file).output().unwrap());
+    assert!(
+        !resumed.contains("run      collect")
+            && resumed.contains("restored bc-s0-")
+            && resumed.contains("done     curve    bc-s0-")
+            && resumed.contains("finished bc-s0-"),
+        "{resumed}"
+    );
+    let bc_training: Vec<&str> = resumed
+        .lines()
+        .filter(|l| l.starts_with("run      train    bc-s0-"))
+        .collect();
+    assert!(
+        !bc_training.is_empty() && bc_training.iter().all(|l| l.contains("resumed at step")),
+        "{resumed}"
+    );
+    let f = results(&fresh);
+    assert_eq!(f["methods"], a["methods"]);
+    assert_eq!(f["sweep"], a["sweep"]);
+    assert!(!fresh.join("results/carried").exists());
 
     // A third run finds everything done and changes nothing.
     let third = ok(experiment(&file).output().unwrap());

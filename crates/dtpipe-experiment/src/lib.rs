@@ -11,6 +11,7 @@
 //! ([`runner::Executor`]); this crate decides what to run, where its output goes, whether it
 //! is done, and what the outputs say together.
 
+pub mod carry;
 pub mod plan;
 pub mod plot;
 pub mod record;

@@ -12,6 +12,7 @@ use anyhow::{Context, Result, bail};
 use dtpipe_core::{RunConfig, checkpoint_path, kept_checkpoint};
 use dtpipe_eval::report::Report;
 
+use crate::carry;
 use crate::plan::{EvalSettings, Invocation, Plan, RunPlan};
 use crate::record::Recorded;
 use crate::results::{self, ExperimentResults};
@@ -352,6 +353,14 @@ impl Runner<'_> {
         settings: &EvalSettings,
         what: &str,
     ) -> Result<bool> {
+        let report = self.plan.report_path(run, step, settings);
+        let what = format!("{what} {} step {step}", run.name);
+        // A report that exists needs no policy (a carried run has the report, not every
+        // checkpoint it was exported from).
+        if read_report(&report)?.is_some() {
+            (self.log)(&format!("done     {what}"));
+            return Ok(true);
+        }
         let policy = self.plan.policy_path(run, step);
         let export = self.plan.export(run, step, checkpoint);
         if !self.stage(
@@ -360,12 +369,6 @@ impl Runner<'_> {
             &export,
         )? {
             return Ok(false);
-        }
-        let report = self.plan.report_path(run, step, settings);
-        let what = format!("{what} {} step {step}", run.name);
-        if read_report(&report)?.is_some() {
-            (self.log)(&format!("done     {what}"));
-            return Ok(true);
         }
         let mut eval = self.plan.eval(run, step, settings);
         if report.exists() {
@@ -433,6 +436,17 @@ impl Runner<'_> {
         }
     }
 
+    fn carry(&mut self, run: &RunPlan) -> Result<()> {
+        if carry::save(self.plan, run, &self.timings)? {
+            (self.log)(&format!(
+                "carried  {} to {}",
+                run.name,
+                carry::carry_dir(self.plan, run).display()
+            ));
+        }
+        Ok(())
+    }
+
     fn write_results(&self) -> Result<()> {
         let plan = self.plan;
         results::gather(plan, &self.timings, self.recorded)?.write(
@@ -469,6 +483,14 @@ impl Runner<'_> {
             if !self.dataset(run.dataset)? {
                 return Ok(false);
             }
+            if let Some(step) = carry::restore(plan, run, &mut self.timings)? {
+                self.timings.save(&plan.work)?;
+                (self.log)(&format!(
+                    "restored {} at step {step} from {}",
+                    run.name,
+                    carry::carry_dir(plan, run).display()
+                ));
+            }
             // Train to each curve point and evaluate it before training on: a run longer than
             // a sitting leaves its curve so far, and the order of the work does not change the
             // result (a pause continues exactly).
@@ -487,8 +509,12 @@ impl Runner<'_> {
                         return Ok(false);
                     }
                     if self.executed > before {
-                        // The table so far, in case this sitting ends before the run does.
+                        // The table so far, and what a later checkout continues from, in case
+                        // this sitting ends before the run does.
                         self.write_results()?;
+                        if step < run.steps {
+                            self.carry(run)?;
+                        }
                     }
                 }
             }
@@ -597,6 +623,39 @@ pub fn rename_legacy_runs(
     Ok(())
 }
 
+/// Brings the results directory's carries ([`carry`]) in line with the work directory: a run
+/// whose results are whole drops its carry; every other run that has trained (paused by this
+/// sitting, or by an earlier one in this work directory) has its state carried.
+fn sync_carries(
+    plan: &Plan,
+    results: &ExperimentResults,
+    timings: &Timings,
+    log: &mut dyn FnMut(&str),
+) -> Result<()> {
+    for run in &plan.runs {
+        let seed = results
+            .methods
+            .iter()
+            .flat_map(|m| &m.seeds)
+            .find(|s| s.run == run.name);
+        if seed.is_some_and(|s| results::finished(plan, s)) {
+            if carry::remove(plan, run)? {
+                log(&format!("finished {}: its carry is removed", run.name));
+            }
+        } else if run.dir.join(dtpipe_core::run::CONFIG_FILE).exists()
+            && checkpoint_step(&run.dir, "last")?.is_some()
+            && carry::save(plan, run, timings)?
+        {
+            log(&format!(
+                "carried  {} to {}",
+                run.name,
+                carry::carry_dir(plan, run).display()
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Runs what is left of `plan` (or, with `dry_run`, prints it), then writes the results
 /// directory with everything finished so far.
 pub fn run(
@@ -651,6 +710,19 @@ pub fn run(
         ));
     }
     if opts.dry_run {
+        for run in &plan.runs {
+            if let Some(c) = carry::load(plan, run)?
+                && !run.dir.join(dtpipe_core::run::CONFIG_FILE).exists()
+            {
+                log(&format!(
+                    "carried  {} at step {} in {} (restored once its dataset is made; the \
+                     estimate below counts its training from the start)",
+                    run.name,
+                    c.step,
+                    carry::carry_dir(plan, run).display()
+                ));
+            }
+        }
         for line in crate::results::estimate(plan, &timings, &recorded, &opts.only)? {
             log(&line);
         }
@@ -675,6 +747,7 @@ pub fn run(
     let finished = runner.all()?;
     let results = results::gather(plan, &runner.timings, &recorded)?;
     results.write(plan, &plan.experiment.results_dir(), &opts.command)?;
+    sync_carries(plan, &results, &runner.timings, runner.log)?;
     Ok((
         if finished {
             Outcome::Complete

@@ -214,4 +214,31 @@ mod tests {
         drop(writer);
         assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 0);
     }
+
+    #[test]
+    fn the_same_demos_written_at_different_times_give_the_same_bytes() {
+        use crate::synthetic::{SyntheticConfig, Tier, generate};
+        let tmp = tempfile::tempdir().unwrap();
+        let data = generate(SyntheticConfig {
+            tier: Tier::Mh,
+            demos: 3,
+            seed: 5,
+        });
+        let write = |name: &str| {
+            let mut w = RobomimicWriter::create(tmp.path().join(name), false).unwrap();
+            for demo in &data.demos {
+                w.write_demo(demo).unwrap();
+            }
+            std::fs::read(w.finish(&data.env_args, &data.masks).unwrap()).unwrap()
+        };
+        let first = write("a.hdf5");
+        // HDF5 can stamp objects with their modification time, to the second (hdf5-metno
+        // turns it off for datasets, as h5py does; a stamped dataset fails this test): a file
+        // written a second later would differ. A dataset made from a collection run again has
+        // the same manifest only if its files have the same bytes.
+        std::thread::sleep(std::time::Duration::from_millis(1100));
+        let second = write("b.hdf5");
+        assert!(first.len() > 10_000, "{} bytes", first.len());
+        assert!(first == second, "the two files differ");
+    }
 }
