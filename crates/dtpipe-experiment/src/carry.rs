@@ -189,19 +189,12 @@ fn sha256(bytes: &[u8]) -> String {
 /// The `timings.json` entries of `run`'s outputs, by path under the work directory.
 fn run_timings(plan: &Plan, run: &RunPlan, timings: &Timings) -> BTreeMap<String, f64> {
     let work = plan.work.display().to_string();
-    let ours = [
-        format!("runs/{}/", run.stem),
-        format!("policies/{}-step", run.stem),
-        format!("evals/{}-step", run.stem),
-    ];
     timings
-        .0
-        .iter()
+        .of_run(&plan.work, &run.stem)
+        .into_iter()
         .filter_map(|(path, s)| {
             let rel = path.strip_prefix(&work)?.trim_start_matches('/');
-            ours.iter()
-                .any(|o| rel.starts_with(o))
-                .then(|| (rel.to_string(), *s))
+            Some((rel.to_string(), s))
         })
         .collect()
 }

@@ -77,17 +77,26 @@ impl Timings {
         self.0.get(&output.display().to_string()).copied()
     }
 
-    /// The outputs of run `from` (its directory's files, its policies and reports) as run
-    /// `to`'s; an entry already there adds up.
-    fn rename_run(&mut self, work: &Path, from: &str, to: &str) {
-        let dir = work.join("runs").join(from).display().to_string();
+    /// The entries of run `stem`'s outputs (its directory's files, its policies and reports).
+    pub fn of_run(&self, work: &Path, stem: &str) -> Vec<(&String, f64)> {
+        let dir = work.join("runs").join(stem).display().to_string();
         let files = [work.join("policies"), work.join("evals")]
-            .map(|d| d.join(format!("{from}-step")).display().to_string());
+            .map(|d| d.join(format!("{stem}-step")).display().to_string());
+        self.0
+            .iter()
+            .filter(|(k, _)| {
+                k.starts_with(&format!("{dir}/")) || files.iter().any(|f| k.starts_with(f))
+            })
+            .map(|(k, v)| (k, *v))
+            .collect()
+    }
+
+    /// The outputs of run `from` as run `to`'s; an entry already there adds up.
+    fn rename_run(&mut self, work: &Path, from: &str, to: &str) {
         let moved: Vec<String> = self
-            .0
-            .keys()
-            .filter(|k| k.starts_with(&format!("{dir}/")) || files.iter().any(|f| k.starts_with(f)))
-            .cloned()
+            .of_run(work, from)
+            .into_iter()
+            .map(|(k, _)| k.clone())
             .collect();
         for old in moved {
             let v = self.0.remove(&old).expect("listed");
