@@ -1,5 +1,5 @@
-//! The experiment's figures: success against training step per method (the seed paper's
-//! Fig. 4 shape), and each method's final success with its interval beside the paper's number.
+//! The experiment's figures: success against training step per method with intervals (the seed
+//! paper's Fig. 4 shape), and each method's final success with its interval beside the paper's number.
 
 use std::path::Path;
 
@@ -7,6 +7,7 @@ use anyhow::{Result, anyhow};
 use plotters::prelude::*;
 
 use dtpipe_eval::plot::register_font;
+use dtpipe_eval::stats::{Z95, wilson_interval};
 
 use crate::results::{ExperimentResults, pooled_at};
 
@@ -30,10 +31,20 @@ fn colour(i: usize) -> RGBColor {
     PALETTE[i % PALETTE.len()]
 }
 
-/// Rollout success (%) against training step, one line per method (seeds pooled).
+/// A curve point: training step, success (%) and its 95% Wilson interval (%).
+struct CurveMark {
+    step: f64,
+    rate: f64,
+    lo: f64,
+    hi: f64,
+}
+
+/// Rollout success (%) against training step, one line per method (seeds pooled), each point
+/// with its 95% Wilson interval: a curve point is 50 episodes or so, and whether two points
+/// differ is what a reader of the curve asks first.
 pub fn curves(results: &ExperimentResults, path: &Path) -> Result<()> {
     register_font();
-    let series: Vec<(String, Vec<(f64, f64)>)> = results
+    let series: Vec<(String, Vec<CurveMark>)> = results
         .methods
         .iter()
         .map(|m| {
@@ -48,7 +59,13 @@ pub fn curves(results: &ExperimentResults, path: &Path) -> Result<()> {
                 .into_iter()
                 .map(|step| {
                     let (k, n) = pooled_at(m, step);
-                    (step as f64, 100.0 * k as f64 / n.max(1) as f64)
+                    let [lo, hi] = wilson_interval(k, n, Z95);
+                    CurveMark {
+                        step: step as f64,
+                        rate: 100.0 * k as f64 / n.max(1) as f64,
+                        lo: 100.0 * lo,
+                        hi: 100.0 * hi,
+                    }
                 })
                 .collect();
             (m.name.clone(), points)
@@ -56,18 +73,27 @@ pub fn curves(results: &ExperimentResults, path: &Path) -> Result<()> {
         .collect();
     let x_max = series
         .iter()
-        .flat_map(|(_, p)| p.iter().map(|(x, _)| *x))
+        .flat_map(|(_, p)| p.iter().map(|p| p.step))
         .fold(1.0f64, f64::max);
+    // Methods share curve steps: each one's marks sit a little to the side of the step so the
+    // intervals do not hide one another.
+    let drawn = series.iter().filter(|(_, p)| !p.is_empty()).count().max(1);
+    let dodge = x_max * 0.006;
     dtpipe_core::replace_atomically(path, |tmp| -> Result<()> {
-        let root = BitMapBackend::new(tmp, (900, 560)).into_drawing_area();
+        let root = BitMapBackend::new(tmp, (1120, 560)).into_drawing_area();
         root.fill(&WHITE).map_err(e)?;
-        let title = format!("{}: rollout success during training", results.name);
-        let mut chart = ChartBuilder::on(&root)
+        // The legend gets its own column: inside the plot it would hide some curve's points.
+        let (plot_area, legend_area) = root.split_horizontally(900);
+        let title = format!(
+            "{}: rollout success during training (95% Wilson)",
+            results.name
+        );
+        let mut chart = ChartBuilder::on(&plot_area)
             .caption(title, ("sans-serif", 22))
             .margin(16)
             .x_label_area_size(40)
             .y_label_area_size(56)
-            .build_cartesian_2d(0.0..x_max * 1.03, 0.0..100.0)
+            .build_cartesian_2d(0.0..x_max * 1.05, 0.0..100.0)
             .map_err(e)?;
         chart
             .configure_mesh()
@@ -77,30 +103,40 @@ pub fn curves(results: &ExperimentResults, path: &Path) -> Result<()> {
             .y_label_formatter(&|y| format!("{y:.0}"))
             .draw()
             .map_err(e)?;
+        let mut slot = 0usize;
         for (i, (name, points)) in series.iter().enumerate() {
             if points.is_empty() {
                 continue;
             }
+            let shift = (slot as f64 - (drawn - 1) as f64 / 2.0) * dodge;
+            slot += 1;
             let c = colour(i);
+            let at = |p: &CurveMark| (p.step + shift, p.rate);
             chart
-                .draw_series(LineSeries::new(points.iter().copied(), c.stroke_width(2)))
-                .map_err(e)?
-                .label(name.clone())
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2))
-                });
+                .draw_series(LineSeries::new(points.iter().map(at), c.stroke_width(2)))
+                .map_err(e)?;
+            let y = 60 + 24 * (slot as i32 - 1);
+            legend_area
+                .draw(&PathElement::new(vec![(0, y), (22, y)], c.stroke_width(2)))
+                .map_err(e)?;
+            legend_area
+                .draw(&Text::new(
+                    name.clone(),
+                    (28, y - 8),
+                    ("sans-serif", 14).into_font(),
+                ))
+                .map_err(e)?;
+            let bar = c.mix(0.6).stroke_width(2);
             chart
-                .draw_series(points.iter().map(|&p| Circle::new(p, 3, c.filled())))
+                .draw_series(points.iter().map(|p| {
+                    let x = p.step + shift;
+                    PathElement::new(vec![(x, p.lo), (x, p.hi)], bar)
+                }))
+                .map_err(e)?;
+            chart
+                .draw_series(points.iter().map(|p| Circle::new(at(p), 3, c.filled())))
                 .map_err(e)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(e)?;
         root.present().map_err(e)?;
         Ok(())
     })
