@@ -316,6 +316,18 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
             "a refused carry left files in the work directory"
         );
     };
+    // Its dry run counts the carried run from the carry: training from the carried step, and
+    // only the curve point the carry has no report for.
+    let plan = ok(experiment(&fresh_file).arg("--dry-run").output().unwrap());
+    let carried_at = format!("carried at {}", carry["step"].as_u64().unwrap());
+    assert!(
+        plan.lines()
+            .any(|l| l.contains(&carried_at) && l.contains("--out") && l.contains("bc-s0-"))
+            && plan
+                .lines()
+                .any(|l| l.contains("eval bc-s0-") && l.contains(": 1 of 2 curve points")),
+        "{plan}"
+    );
     // Refused: a carry made on other data (its manifest's sha256 is not this dataset's) ...
     let carry_json = fresh_carry.join("carry.json");
     let good = std::fs::read_to_string(&carry_json).unwrap();

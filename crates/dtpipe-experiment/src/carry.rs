@@ -56,6 +56,16 @@ pub struct CarriedFile {
     pub bytes: u64,
 }
 
+impl CarryManifest {
+    /// Whether the carry holds `path` (a file under the plan's work directory).
+    pub fn holds(&self, plan: &Plan, path: &Path) -> bool {
+        path.strip_prefix(&plan.work)
+            .ok()
+            .and_then(|rel| rel.to_str())
+            .is_some_and(|rel| self.files.contains_key(rel))
+    }
+}
+
 /// `<results>/carried/<run>`.
 pub fn carry_dir(plan: &Plan, run: &RunPlan) -> PathBuf {
     plan.experiment

@@ -797,10 +797,20 @@ pub fn estimate(
                 (base * (3.0 / k.max(3.0)), "guessed")
             }
         };
-        let (state, left) = match train_state(run)? {
-            TrainState::Done => ("done".to_string(), 0),
-            TrainState::Fresh { .. } => ("todo".to_string(), run.steps),
-            TrainState::Resume { from } => (format!("at {from}"), run.steps - from),
+        // A run this work directory lacks but the results directory carries resumes from its
+        // carry, with the carry's curve reports.
+        let carried = match train_state(run)? {
+            TrainState::Fresh { .. } => crate::carry::load(plan, run)?,
+            _ => None,
+        };
+        let (state, left) = match (train_state(run)?, &carried) {
+            (TrainState::Done, _) => ("done".to_string(), 0),
+            (TrainState::Fresh { .. }, Some(c)) => (
+                format!("carried at {}", c.step),
+                run.steps.saturating_sub(c.step),
+            ),
+            (TrainState::Fresh { .. }, None) => ("todo".to_string(), run.steps),
+            (TrainState::Resume { from }, _) => (format!("at {from}"), run.steps - from),
         };
         let secs = left as f64 * batch / rate;
         total += secs;
@@ -811,7 +821,16 @@ pub fn estimate(
             rate
         ));
         let points = curve_points(plan, run)?;
-        let left_points = points.iter().filter(|(_, r)| r.is_none()).count();
+        let curve_settings = plan.curve_settings();
+        let left_points = points
+            .iter()
+            .filter(|(step, r)| {
+                r.is_none()
+                    && !carried.as_ref().is_some_and(|c| {
+                        c.holds(plan, &plan.report_path(run, *step, &curve_settings))
+                    })
+            })
+            .count();
         let finals: usize = if e.eval.all_checkpoints { 3 } else { 1 };
         let done_finals = if train_state(run)? == TrainState::Done {
             let settings = plan.final_settings();

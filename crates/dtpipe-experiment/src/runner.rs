@@ -724,8 +724,7 @@ pub fn run(
                 && !run.dir.join(dtpipe_core::run::CONFIG_FILE).exists()
             {
                 log(&format!(
-                    "carried  {} at step {} in {} (restored once its dataset is made; the \
-                     estimate below counts its training from the start)",
+                    "carried  {} at step {} in {} (restored once its dataset is made)",
                     run.name,
                     c.step,
                     carry::carry_dir(plan, run).display()
