@@ -365,6 +365,15 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
     );
     let f = results(&fresh);
     assert_eq!(f["methods"], a["methods"]);
+    // Every run's wall times name the machine that measured them, the carried run's too.
+    let here = Value::from(vec![dtpipe_experiment::machine::this_machine()]);
+    let machines = f["machines"].as_object().unwrap();
+    assert_eq!(
+        machines.len(),
+        f["wall_s"].as_object().unwrap().len(),
+        "{f:#}"
+    );
+    assert!(machines.values().all(|m| *m == here), "{f:#}");
     assert_eq!(f["sweep"], a["sweep"]);
     assert!(!fresh.join("results/carried").exists());
 

@@ -16,7 +16,7 @@
 //! What it is not: a copy of the work directory. Checkpoints other than those three, the
 //! exported policies and the data are made again.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail, ensure};
@@ -48,6 +48,10 @@ pub struct CarryManifest {
     /// What the run's stages cost so far (`timings.json` entries, by path under the work
     /// directory), so the table's wall times stay the whole run's.
     pub timings: BTreeMap<String, f64>,
+    /// The machines that ran those stages, by the same paths (absent in carries made before
+    /// machines were recorded).
+    #[serde(default)]
+    pub machines: BTreeMap<String, BTreeSet<String>>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -196,17 +200,21 @@ fn sha256(bytes: &[u8]) -> String {
         .collect()
 }
 
-/// The `timings.json` entries of `run`'s outputs, by path under the work directory.
-fn run_timings(plan: &Plan, run: &RunPlan, timings: &Timings) -> BTreeMap<String, f64> {
+/// The `timings.json` entries of `run`'s outputs, by path under the work directory: seconds,
+/// and the machines that ran them.
+type RunTimings = (BTreeMap<String, f64>, BTreeMap<String, BTreeSet<String>>);
+
+fn run_timings(plan: &Plan, run: &RunPlan, timings: &Timings) -> RunTimings {
     let work = plan.work.display().to_string();
-    timings
-        .of_run(&plan.work, &run.stem)
-        .into_iter()
-        .filter_map(|(path, s)| {
-            let rel = path.strip_prefix(&work)?.trim_start_matches('/');
-            Some((rel.to_string(), s))
-        })
-        .collect()
+    let (mut seconds, mut machines) = (BTreeMap::new(), BTreeMap::new());
+    for (path, s, m) in timings.of_run(&plan.work, &run.stem) {
+        if let Some(rel) = path.strip_prefix(&work) {
+            let rel = rel.trim_start_matches('/').to_string();
+            seconds.insert(rel.clone(), s);
+            machines.insert(rel, m);
+        }
+    }
+    (seconds, machines)
 }
 
 /// Writes (or brings up to date) the carry of `run`, which has trained; `Ok(false)` when the
@@ -234,6 +242,7 @@ pub fn save(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<bool> {
         std::fs::remove_dir_all(&partial)
             .with_context(|| format!("cannot remove {}", partial.display()))?;
     }
+    let (timings, machines) = run_timings(plan, run, timings);
     let mut manifest = CarryManifest {
         format: CARRY_FORMAT.into(),
         version: CARRY_VERSION,
@@ -241,7 +250,8 @@ pub fn save(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<bool> {
         step,
         manifest_sha256: config.data.manifest_sha256.clone(),
         files: BTreeMap::new(),
-        timings: run_timings(plan, run, timings),
+        timings,
+        machines,
     };
     for (rel, how) in &files {
         let source = plan.work.join(rel);
@@ -350,10 +360,9 @@ pub fn restore(plan: &Plan, run: &RunPlan, timings: &mut Timings) -> Result<Opti
         dtpipe_core::write_atomic(&path, &bytes)
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
-    let work = plan.work.display().to_string();
     for (rel, seconds) in &carry.timings {
-        let key = Path::new(&work).join(rel).display().to_string();
-        timings.0.entry(key).or_insert(*seconds);
+        let machines = carry.machines.get(rel).cloned().unwrap_or_default();
+        timings.restore(&plan.work.join(rel), *seconds, machines);
     }
     Ok(Some(carry.step))
 }

@@ -12,6 +12,7 @@
 //! is done, and what the outputs say together.
 
 pub mod carry;
+pub mod machine;
 pub mod plan;
 pub mod plot;
 pub mod record;

@@ -17,7 +17,7 @@ use anyhow::{Context, Result};
 use serde_json::Value;
 
 use crate::plan::{Plan, RunPlan};
-use crate::results::{ExperimentResults, SeedResult, SourceResult, SweepResult};
+use crate::results::{ExperimentResults, RunCost, SeedResult, SourceResult, SweepResult};
 
 /// What an earlier results file of the same experiment holds, when its settings still apply.
 #[derive(Debug, Default)]
@@ -93,17 +93,17 @@ impl Recorded {
     }
 
     /// The run's record, when it holds everything the plan asks of the run.
-    pub fn run(&self, plan: &Plan, run: &RunPlan) -> Option<(&SeedResult, [f64; 2])> {
-        let (seed, wall) = self.seed_of(run)?;
+    pub fn run(&self, plan: &Plan, run: &RunPlan) -> Option<(&SeedResult, RunCost)> {
+        let (seed, cost) = self.seed_of(run)?;
         let curve: Vec<u64> = seed.curve.iter().map(|p| p.step).collect();
         let finished = crate::results::finished(plan, seed)
             && seed.steps == run.steps
             && curve == plan.curve_steps(run);
-        finished.then_some((seed, wall))
+        finished.then_some((seed, cost))
     }
 
-    /// The record of `run` (under its name or its legacy one) and its wall times.
-    fn seed_of(&self, run: &RunPlan) -> Option<(&SeedResult, [f64; 2])> {
+    /// The record of `run` (under its name or its legacy one), its wall times and machines.
+    fn seed_of(&self, run: &RunPlan) -> Option<(&SeedResult, RunCost)> {
         let results = self.results.as_ref()?;
         let seed = results
             .methods
@@ -111,18 +111,26 @@ impl Recorded {
             .flat_map(|m| &m.seeds)
             .find(|s| s.run == run.name || s.run == run.legacy_name)?;
         let wall = results.wall_s.get(&seed.run).copied().unwrap_or([0.0; 2]);
-        Some((seed, wall))
+        // A record from before machines were recorded: its wall times name none.
+        let machines = match results.machines.get(&seed.run) {
+            Some(m) => m.clone(),
+            None if wall != [0.0; 2] => {
+                std::collections::BTreeSet::from([crate::machine::NOT_RECORDED.to_string()])
+            }
+            None => Default::default(),
+        };
+        Some((seed, RunCost { wall, machines }))
     }
 
     /// A run an earlier sitting left unfinished, when its record holds curve points (the
     /// first of the run's own, same length of schedule): the table keeps them until the work
     /// directory's run has as many. The run itself is not continued from them.
-    pub fn unfinished(&self, plan: &Plan, run: &RunPlan) -> Option<(&SeedResult, [f64; 2])> {
-        let (seed, wall) = self.seed_of(run)?;
+    pub fn unfinished(&self, plan: &Plan, run: &RunPlan) -> Option<(&SeedResult, RunCost)> {
+        let (seed, cost) = self.seed_of(run)?;
         let steps = plan.curve_steps(run);
         let first_points = seed.curve.len() <= steps.len()
             && seed.curve.iter().zip(&steps).all(|(p, s)| p.step == *s);
-        (!seed.curve.is_empty() && first_points && seed.steps == run.steps).then_some((seed, wall))
+        (!seed.curve.is_empty() && first_points && seed.steps == run.steps).then_some((seed, cost))
     }
 
     /// A source's counts, when recorded for the same collect line (or given file).
@@ -334,6 +342,45 @@ seed = 2
         };
         assert!(row("BC").ends_with("| 10 min |"), "{}", row("BC"));
         assert!(row("DT-3").ends_with("| – |"), "{}", row("DT-3"));
+    }
+
+    #[test]
+    fn the_runs_table_names_each_runs_machines_and_lists_them() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = plan(tmp.path(), 3);
+        let mut r = with_first_run_finished(&p);
+        let (zen5, zen4) = (
+            "AMD EPYC (family 26), 2 CPUs",
+            "AMD EPYC (family 25), 2 CPUs",
+        );
+        let set = |ms: &[&str]| ms.iter().map(|m| m.to_string()).collect();
+        r.machines.insert(p.runs[0].name.clone(), set(&[zen5]));
+        // Trained across two sittings, the first one's seconds from before machines were kept.
+        r.machines.insert(
+            p.runs[1].name.clone(),
+            set(&[zen4, crate::machine::NOT_RECORDED]),
+        );
+        let md = r.markdown(&p, "dtpipe experiment t.toml");
+        let run_row = |run: &str| {
+            md.lines()
+                .find(|l| l.contains(&format!("`{run}`")))
+                .unwrap()
+                .to_string()
+        };
+        assert!(run_row(&p.runs[0].name).ends_with("| M2 |"), "{md}");
+        assert!(
+            run_row(&p.runs[1].name).ends_with("| M1, not recorded |"),
+            "{md}"
+        );
+        assert!(
+            md.contains(&format!("- M1: {zen4}\n- M2: {zen5}\n")),
+            "{md}"
+        );
+        // Runs without a record of either say so.
+        let mut bare = with_first_run_finished(&p);
+        bare.machines.clear();
+        let md = bare.markdown(&p, "dtpipe experiment t.toml");
+        assert!(!md.contains("Machines the wall times"), "{md}");
     }
 
     /// The schedule column says how the learning rate moves, which sources are oversampled and

@@ -4,7 +4,7 @@
 //! them pooled over seeds, with its interval; the sweep. Written as `results.md`,
 //! `results.json` and figures, from whatever is finished (a row still running says so).
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use anyhow::{Context, Result};
@@ -191,6 +191,18 @@ pub struct ExperimentResults {
     pub complete: bool,
     /// Seconds per run: training (all sittings) and its evaluations. Not part of the result.
     pub wall_s: BTreeMap<String, [f64; 2]>,
+    /// Per run, the machines its training and evaluations ran on (see [`crate::machine`]);
+    /// absent from results written before machines were recorded. Not part of the result.
+    #[serde(default)]
+    pub machines: BTreeMap<String, BTreeSet<String>>,
+}
+
+/// What a run cost and where: its `wall_s` and `machines` entries.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RunCost {
+    /// Training (all sittings) and evaluation seconds.
+    pub wall: [f64; 2],
+    pub machines: BTreeSet<String>,
 }
 
 fn val_loss_at(rows: &[MetricsRow], step: u64) -> Option<f64> {
@@ -200,7 +212,7 @@ fn val_loss_at(rows: &[MetricsRow], step: u64) -> Option<f64> {
         .next_back()
 }
 
-fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedResult, [f64; 2])> {
+fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedResult, RunCost)> {
     let state = train_state(run)?;
     let trained = state == TrainState::Done;
     let trained_to = match state {
@@ -209,6 +221,7 @@ fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedRes
     };
     let metrics = read_metrics(&run.dir)?;
     let mut eval_s = 0.0;
+    let mut machines = BTreeSet::new();
     let curve_settings = plan.curve_settings();
     let mut curve = Vec::new();
     for (step, r) in curve_points(plan, run)? {
@@ -218,9 +231,9 @@ fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedRes
                 success: Rate::new(successes, finished),
                 val_loss: val_loss_at(&metrics, step),
             });
-            eval_s += timings
-                .get(&plan.report_path(run, step, &curve_settings))
-                .unwrap_or(0.0);
+            let path = plan.report_path(run, step, &curve_settings);
+            eval_s += timings.get(&path).unwrap_or(0.0);
+            machines.extend(timings.machines_of(&path));
         }
     }
     let mut finals = Vec::new();
@@ -237,12 +250,13 @@ fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedRes
                     mean_return: r.mean_return,
                 });
                 eval_s += timings.get(&path).unwrap_or(0.0);
+                machines.extend(timings.machines_of(&path));
             }
         }
     }
-    let train_s = timings
-        .get(&run.dir.join(dtpipe_core::run::CONFIG_FILE))
-        .unwrap_or(0.0);
+    let config = run.dir.join(dtpipe_core::run::CONFIG_FILE);
+    let train_s = timings.get(&config).unwrap_or(0.0);
+    machines.extend(timings.machines_of(&config));
     Ok((
         SeedResult {
             seed: run.seed,
@@ -254,7 +268,10 @@ fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedRes
             curve,
             finals,
         },
-        [train_s, eval_s],
+        RunCost {
+            wall: [train_s, eval_s],
+            machines,
+        },
     ))
 }
 
@@ -300,27 +317,30 @@ pub fn gather(plan: &Plan, timings: &Timings, recorded: &Recorded) -> Result<Exp
         }
     }
     let mut methods: Vec<MethodResult> = Vec::new();
-    let mut wall_s = BTreeMap::new();
+    let (mut wall_s, mut machines) = (BTreeMap::new(), BTreeMap::new());
     let mut complete = true;
     for spec in &e.method {
         let mut row: Option<MethodResult> = None;
         for run in plan.runs.iter().filter(|r| r.method == spec.name) {
-            let (mut seed, mut wall) = seed_result(plan, run, timings)?;
+            let (mut seed, mut cost) = seed_result(plan, run, timings)?;
             if !finished(plan, &seed) {
-                if let Some((record, recorded_wall)) = recorded.run(plan, run) {
-                    (seed, wall) = (record.clone(), recorded_wall);
+                if let Some((record, recorded_cost)) = recorded.run(plan, run) {
+                    (seed, cost) = (record.clone(), recorded_cost);
                     // A record made under the run's legacy name is the run's under this one.
                     seed.run = run.name.clone();
-                } else if let Some((record, recorded_wall)) = recorded.unfinished(plan, run)
+                } else if let Some((record, recorded_cost)) = recorded.unfinished(plan, run)
                     && record.curve.len() > seed.curve.len()
                 {
                     // The curve so far of an earlier sitting, until this one's run passes it.
-                    (seed, wall) = (record.clone(), recorded_wall);
+                    (seed, cost) = (record.clone(), recorded_cost);
                     seed.run = run.name.clone();
                     seed.earlier_sitting = true;
                 }
             }
-            wall_s.insert(run.name.clone(), wall);
+            wall_s.insert(run.name.clone(), cost.wall);
+            if !cost.machines.is_empty() {
+                machines.insert(run.name.clone(), cost.machines);
+            }
             complete &= finished(plan, &seed);
             row.get_or_insert_with(|| MethodResult {
                 name: spec.name.clone(),
@@ -353,6 +373,7 @@ pub fn gather(plan: &Plan, timings: &Timings, recorded: &Recorded) -> Result<Exp
         sweep: None,
         complete,
         wall_s,
+        machines,
     };
     if let (Some(settings), Some((run, step))) =
         (plan.sweep_settings(), sweep_choice(plan, &results))
@@ -537,7 +558,27 @@ impl ExperimentResults {
                 wall
             ));
         }
-        md.push_str("\n![final success](final.png)\n\n## Runs\n\n| method | seed | run | trained | chosen step | best rollout | last | best val | eval wall |\n|---|---:|---|---|---:|---|---|---|---:|\n");
+        md.push_str("\n![final success](final.png)\n\n## Runs\n\n| method | seed | run | trained | chosen step | best rollout | last | best val | eval wall | machine |\n|---|---:|---|---|---:|---|---|---|---:|---|\n");
+        // Machines by a short label (M1, M2, …), listed under the table: a wall time is only
+        // comparable on the same one.
+        let labels: BTreeMap<&str, String> = self
+            .machines
+            .values()
+            .flatten()
+            .filter(|m| m.as_str() != crate::machine::NOT_RECORDED)
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .enumerate()
+            .map(|(i, m)| (m.as_str(), format!("M{}", i + 1)))
+            .collect();
+        let machine_of = |run: &str| match self.machines.get(run) {
+            Some(ms) => ms
+                .iter()
+                .map(|m| labels.get(m.as_str()).cloned().unwrap_or_else(|| m.clone()))
+                .collect::<Vec<_>>()
+                .join(", "),
+            None => "–".into(),
+        };
         for m in &self.methods {
             for s in &m.seeds {
                 let f = |label: &str| {
@@ -546,7 +587,7 @@ impl ExperimentResults {
                         .unwrap_or_else(|| "–".into())
                 };
                 md.push_str(&format!(
-                    "| {} | {} | `{}` | {} | {} | {} | {} | {} | {} |\n",
+                    "| {} | {} | `{}` | {} | {} | {} | {} | {} | {} | {} |\n",
                     m.name,
                     s.seed,
                     s.run,
@@ -564,8 +605,19 @@ impl ExperimentResults {
                     f("best rollout"),
                     f("last"),
                     f("best validation"),
-                    minutes(self.wall_s.get(&s.run).map_or(0.0, |w| w[1]))
+                    minutes(self.wall_s.get(&s.run).map_or(0.0, |w| w[1])),
+                    machine_of(&s.run)
                 ));
+            }
+        }
+        if !self.machines.is_empty() {
+            md.push_str(
+                "\nMachines the wall times were measured on (a run that crossed sittings may \
+                 name several; \"not recorded\": seconds measured before dtpipe recorded the \
+                 machine):\n\n",
+            );
+            for (machine, label) in &labels {
+                md.push_str(&format!("- {label}: {machine}\n"));
             }
         }
         md.push_str(&format!(

@@ -8,7 +8,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, bail, ensure};
 use dtpipe_core::{RunConfig, checkpoint_path, kept_checkpoint};
 use dtpipe_eval::report::Report;
 
@@ -47,10 +47,31 @@ pub enum Outcome {
     Planned,
 }
 
-/// Seconds each executed stage took, by its output path (`<work>/timings.json`), so that a
-/// table written in a later sitting still knows what earlier ones cost.
-#[derive(Debug, Default, Clone, serde::Serialize, serde::Deserialize)]
-pub struct Timings(pub BTreeMap<String, f64>);
+/// Seconds each executed stage took, and which machines ran it, by its output path
+/// (`<work>/timings.json`), so that a table written in a later sitting still knows what earlier
+/// ones cost and where.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Timings {
+    seconds: BTreeMap<String, f64>,
+    /// The machines ([`crate::machine::this_machine`]) that ran some of each output's stage;
+    /// [`crate::machine::NOT_RECORDED`] stands for seconds an older dtpipe recorded without one.
+    machines: BTreeMap<String, BTreeSet<String>>,
+}
+
+const TIMINGS_FORMAT: &str = "dtpipe-timings";
+
+/// `timings.json` as written since machines are recorded; before, it was the bare
+/// `{path: seconds}` map, which is still read (its entries' machines not recorded).
+#[derive(serde::Serialize, serde::Deserialize)]
+#[serde(untagged)]
+enum TimingsFile {
+    Current {
+        format: String,
+        seconds: BTreeMap<String, f64>,
+        machines: BTreeMap<String, BTreeSet<String>>,
+    },
+    Legacy(BTreeMap<String, f64>),
+}
 
 impl Timings {
     fn path(work: &Path) -> PathBuf {
@@ -64,31 +85,79 @@ impl Timings {
         }
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("cannot read {}", path.display()))?;
-        serde_json::from_str(&text).with_context(|| format!("{} is not valid", path.display()))
+        let file: TimingsFile = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not valid", path.display()))?;
+        Ok(match file {
+            TimingsFile::Current {
+                format,
+                seconds,
+                machines,
+            } => {
+                ensure!(
+                    format == TIMINGS_FORMAT,
+                    "{}: format `{format}`, expected `{TIMINGS_FORMAT}`",
+                    path.display()
+                );
+                Self { seconds, machines }
+            }
+            TimingsFile::Legacy(seconds) => Self {
+                seconds,
+                machines: BTreeMap::new(),
+            },
+        })
     }
 
     fn save(&self, work: &Path) -> Result<()> {
-        let text = serde_json::to_string_pretty(self)?;
+        let file = TimingsFile::Current {
+            format: TIMINGS_FORMAT.into(),
+            seconds: self.seconds.clone(),
+            machines: self.machines.clone(),
+        };
+        let text = serde_json::to_string_pretty(&file)?;
         dtpipe_core::write_atomic(&Self::path(work), text.as_bytes())
             .with_context(|| format!("cannot write {}", Self::path(work).display()))
     }
 
     pub fn get(&self, output: &Path) -> Option<f64> {
-        self.0.get(&output.display().to_string()).copied()
+        self.seconds.get(&output.display().to_string()).copied()
     }
 
-    /// The entries of run `stem`'s outputs (its directory's files, its policies and reports).
-    pub fn of_run(&self, work: &Path, stem: &str) -> Vec<(&String, f64)> {
+    /// The machines that ran the stage of `output` (none when it has no timing).
+    pub fn machines_of(&self, output: &Path) -> BTreeSet<String> {
+        let key = output.display().to_string();
+        match self.machines.get(&key) {
+            Some(m) => m.clone(),
+            None if self.seconds.contains_key(&key) => {
+                BTreeSet::from([crate::machine::NOT_RECORDED.to_string()])
+            }
+            None => BTreeSet::new(),
+        }
+    }
+
+    /// The entries of run `stem`'s outputs (its directory's files, its policies and reports):
+    /// path, seconds and machines.
+    pub fn of_run(&self, work: &Path, stem: &str) -> Vec<(&String, f64, BTreeSet<String>)> {
         let dir = work.join("runs").join(stem).display().to_string();
         let files = [work.join("policies"), work.join("evals")]
             .map(|d| d.join(format!("{stem}-step")).display().to_string());
-        self.0
+        self.seconds
             .iter()
             .filter(|(k, _)| {
                 k.starts_with(&format!("{dir}/")) || files.iter().any(|f| k.starts_with(f))
             })
-            .map(|(k, v)| (k, *v))
+            .map(|(k, v)| (k, *v, self.machines_of(Path::new(k))))
             .collect()
+    }
+
+    /// An entry an earlier sitting left (a carry's): kept if this work directory has none.
+    pub fn restore(&mut self, output: &Path, seconds: f64, machines: BTreeSet<String>) {
+        let key = output.display().to_string();
+        if !self.seconds.contains_key(&key) {
+            self.seconds.insert(key.clone(), seconds);
+            if !machines.is_empty() {
+                self.machines.insert(key, machines);
+            }
+        }
     }
 
     /// The outputs of run `from` as run `to`'s; an entry already there adds up.
@@ -96,30 +165,40 @@ impl Timings {
         let moved: Vec<String> = self
             .of_run(work, from)
             .into_iter()
-            .map(|(k, _)| k.clone())
+            .map(|(k, _, _)| k.clone())
             .collect();
         for old in moved {
-            let v = self.0.remove(&old).expect("listed");
+            let machines = self.machines_of(Path::new(&old));
+            self.machines.remove(&old);
+            let v = self.seconds.remove(&old).expect("listed");
             let new = old.replacen(from, to, 1);
-            *self.0.entry(new).or_default() += v;
+            let had = self.machines_of(Path::new(&new));
+            *self.seconds.entry(new.clone()).or_default() += v;
+            self.machines
+                .insert(new, had.into_iter().chain(machines).collect());
         }
     }
 
-    /// Adds to what the output already cost (a training resumed in three sittings is the sum).
+    /// Adds to what the output already cost (a training resumed in three sittings is the sum),
+    /// on this machine.
     fn add(&mut self, output: &Path, seconds: f64) {
-        *self.0.entry(output.display().to_string()).or_default() += seconds;
+        let mut machines = self.machines_of(output);
+        machines.insert(crate::machine::this_machine().to_string());
+        let key = output.display().to_string();
+        *self.seconds.entry(key.clone()).or_default() += seconds;
+        self.machines.insert(key, machines);
     }
 
     /// What the stage that wrote `output` cost: a continued stage (a resumed training) adds to
     /// the earlier sittings' seconds; one done from the start (its earlier output moved away or
     /// overwritten) replaces them.
     fn record(&mut self, output: &Path, seconds: f64, work: Work) {
-        match work {
-            Work::Continues => self.add(output, seconds),
-            Work::FromTheStart => {
-                self.0.insert(output.display().to_string(), seconds);
-            }
+        if work == Work::FromTheStart {
+            let key = output.display().to_string();
+            self.seconds.remove(&key);
+            self.machines.remove(&key);
         }
+        self.add(output, seconds);
     }
 }
 
@@ -787,6 +866,48 @@ mod tests {
     }
 
     #[test]
+    fn each_timing_names_the_machines_that_ran_it_and_old_ones_say_they_did_not() {
+        let tmp = tempfile::tempdir().unwrap();
+        let work = tmp.path();
+        let here = crate::machine::this_machine().to_string();
+        let run = work.join("runs/dt-3-s0-x/config.json");
+        let report = work.join("evals/dt-3-s0-x-step20-eval-0.json");
+        // timings.json as dtpipe wrote it before machines were recorded.
+        let legacy = serde_json::json!({ run.display().to_string(): 10.0 });
+        std::fs::write(work.join("timings.json"), legacy.to_string()).unwrap();
+        let mut timings = Timings::load(work).unwrap();
+        assert_eq!(timings.get(&run), Some(10.0));
+        let unknown = BTreeSet::from([crate::machine::NOT_RECORDED.to_string()]);
+        assert_eq!(timings.machines_of(&run), unknown);
+        assert!(
+            timings.machines_of(&report).is_empty(),
+            "no timing, no machine"
+        );
+        // Continued here: both the old seconds' unknown machine and this one.
+        timings.record(&run, 5.0, Work::Continues);
+        timings.record(&report, 7.0, Work::FromTheStart);
+        assert_eq!(
+            timings.machines_of(&run),
+            BTreeSet::from([crate::machine::NOT_RECORDED.to_string(), here.clone()])
+        );
+        timings.save(work).unwrap();
+        let saved = Timings::load(work).unwrap();
+        assert_eq!(saved, timings);
+        assert_eq!(saved.get(&run), Some(15.0));
+        assert_eq!(saved.machines_of(&report), BTreeSet::from([here.clone()]));
+        // Started over here: only this machine ran what the seconds now count.
+        timings.record(&run, 4.0, Work::FromTheStart);
+        assert_eq!(timings.machines_of(&run), BTreeSet::from([here]));
+        // A file of another kind is refused, not read as no timings.
+        std::fs::write(
+            work.join("timings.json"),
+            r#"{"format": "other", "seconds": {}, "machines": {}}"#,
+        )
+        .unwrap();
+        assert!(Timings::load(work).is_err());
+    }
+
+    #[test]
     fn runs_under_legacy_names_are_renamed_with_their_outputs() {
         let tmp = tempfile::tempdir().unwrap();
         let mut e = crate::plan::test_experiment("");
@@ -861,7 +982,10 @@ mod tests {
         assert_eq!(saved.get(&a.dir.join("config.json")), Some(5.0));
         assert_eq!(saved.get(&report), Some(2.0));
         assert_eq!(saved.get(&other), Some(1.0));
-        assert_eq!(saved.0.len(), 3);
+        assert_eq!(saved.seconds.len(), 3);
+        // The renamed entries keep the machine that ran them.
+        let here = BTreeSet::from([crate::machine::this_machine().to_string()]);
+        assert_eq!(saved.machines_of(&report), here);
         // Done once: nothing left to rename.
         assert!(plan.legacy_runs().is_empty());
     }
