@@ -610,7 +610,7 @@ impl ExperimentResults {
                 ));
             }
         }
-        if !self.machines.is_empty() {
+        if !labels.is_empty() {
             md.push_str(
                 "\nMachines the wall times were measured on (a run that crossed sittings may \
                  name several; \"not recorded\": seconds measured before dtpipe recorded the \
