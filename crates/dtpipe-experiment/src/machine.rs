@@ -5,10 +5,21 @@
 //! of a float): the description adds the CPU's family, model and stepping and the CPUs this
 //! process may use.
 
+use std::collections::BTreeSet;
 use std::sync::OnceLock;
 
 /// What a wall time recorded by a dtpipe before machines were recorded is marked with.
 pub const NOT_RECORDED: &str = "not recorded";
+
+/// The machines of a wall time: those recorded, else, for seconds measured before machines
+/// were recorded (`timed`), [`NOT_RECORDED`]; none for no seconds.
+pub fn of_timing(recorded: Option<&BTreeSet<String>>, timed: bool) -> BTreeSet<String> {
+    match recorded {
+        Some(m) => m.clone(),
+        None if timed => BTreeSet::from([NOT_RECORDED.to_string()]),
+        None => BTreeSet::new(),
+    }
+}
 
 /// This machine, e.g. `AMD EPYC (AuthenticAMD family 26 model 2 stepping 1), 2 CPUs`.
 pub fn this_machine() -> &'static str {

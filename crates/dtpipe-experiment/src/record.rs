@@ -112,13 +112,7 @@ impl Recorded {
             .find(|s| s.run == run.name || s.run == run.legacy_name)?;
         let wall = results.wall_s.get(&seed.run).copied().unwrap_or([0.0; 2]);
         // A record from before machines were recorded: its wall times name none.
-        let machines = match results.machines.get(&seed.run) {
-            Some(m) => m.clone(),
-            None if wall != [0.0; 2] => {
-                std::collections::BTreeSet::from([crate::machine::NOT_RECORDED.to_string()])
-            }
-            None => Default::default(),
-        };
+        let machines = crate::machine::of_timing(results.machines.get(&seed.run), wall != [0.0; 2]);
         Some((seed, RunCost { wall, machines }))
     }
 

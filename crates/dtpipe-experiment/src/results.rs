@@ -851,11 +851,12 @@ pub fn estimate(
         };
         // A run this work directory lacks but the results directory carries resumes from its
         // carry, with the carry's curve reports.
-        let carried = match train_state(run)? {
+        let train = train_state(run)?;
+        let carried = match train {
             TrainState::Fresh { .. } => crate::carry::load(plan, run)?,
             _ => None,
         };
-        let (state, left) = match (train_state(run)?, &carried) {
+        let (state, left) = match (train, &carried) {
             (TrainState::Done, _) => ("done".to_string(), 0),
             (TrainState::Fresh { .. }, Some(c)) => (
                 format!("carried at {}", c.step),
@@ -884,7 +885,7 @@ pub fn estimate(
             })
             .count();
         let finals: usize = if e.eval.all_checkpoints { 3 } else { 1 };
-        let done_finals = if train_state(run)? == TrainState::Done {
+        let done_finals = if train == TrainState::Done {
             let settings = plan.final_settings();
             final_checkpoints(plan, run)?
                 .iter()

@@ -125,13 +125,7 @@ impl Timings {
     /// The machines that ran the stage of `output` (none when it has no timing).
     pub fn machines_of(&self, output: &Path) -> BTreeSet<String> {
         let key = output.display().to_string();
-        match self.machines.get(&key) {
-            Some(m) => m.clone(),
-            None if self.seconds.contains_key(&key) => {
-                BTreeSet::from([crate::machine::NOT_RECORDED.to_string()])
-            }
-            None => BTreeSet::new(),
-        }
+        crate::machine::of_timing(self.machines.get(&key), self.seconds.contains_key(&key))
     }
 
     /// The entries of run `stem`'s outputs (its directory's files, its policies and reports):
