@@ -40,8 +40,9 @@ impl Rate {
         }
     }
 
-    /// `81/100 · 81.0% [72.2, 87.5]`
-    fn text(&self) -> String {
+    /// `81/100 · 81.0% [72.2, 87.5]`: how results.md writes a rate, and what a document
+    /// quoting it must match.
+    pub fn text(&self) -> String {
         format!(
             "{}/{} · {:.1}% [{:.1}, {:.1}]",
             self.successes,
@@ -450,6 +451,27 @@ fn minutes(s: f64) -> String {
 }
 
 impl ExperimentResults {
+    /// Every success rate results.md shows: each run's curve points and fresh-episode finals,
+    /// each row's pooled numbers (the curve's choice, last, best validation) and the sweep's
+    /// rows. What a document may quote from these results.
+    pub fn rates(&self) -> Vec<Rate> {
+        let mut rates = Vec::new();
+        for method in &self.methods {
+            for seed in &method.seeds {
+                rates.extend(seed.curve.iter().map(|p| p.success.clone()));
+                rates.extend(seed.finals.iter().map(|f| f.success.clone()));
+            }
+            rates.extend(method.selected.clone());
+            for checkpoint in ["best rollout", "last", "best validation"] {
+                rates.extend(method.pooled_final(checkpoint).map(|p| p.success));
+            }
+        }
+        if let Some(sweep) = &self.sweep {
+            rates.extend(sweep.rows.iter().map(|r| r.success.clone()));
+        }
+        rates
+    }
+
     /// `results.md`.
     pub fn markdown(&self, plan: &Plan, command: &str) -> String {
         let e = &plan.experiment;
