@@ -339,6 +339,29 @@ seed = 2
     }
 
     #[test]
+    fn the_curve_table_gives_each_point_its_count_and_interval() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = plan(tmp.path(), 3);
+        let mut r = with_first_run_finished(&p);
+        r.methods[0].seeds[0].curve[0].success = Rate::new(41, 150);
+        r.methods[0].seeds[0].curve[0].val_loss = Some(-0.4622);
+        let md = r.markdown(&p, "dtpipe experiment t.toml");
+        let curves = md.split("## Learning curves").nth(1).unwrap();
+        let row = |step: u64| {
+            curves
+                .lines()
+                .find(|l| l.starts_with(&format!("| {step} |")))
+                .unwrap()
+                .to_string()
+        };
+        assert_eq!(
+            row(20),
+            "| 20 | 41/150 · 27.3% [20.8, 35.0], val -0.462 | |"
+        );
+        assert_eq!(row(40), "| 40 | 1/2 · 50.0% [9.5, 90.5] | |");
+    }
+
+    #[test]
     fn the_runs_table_names_each_runs_machines_and_lists_them() {
         let tmp = tempfile::tempdir().unwrap();
         let p = plan(tmp.path(), 3);

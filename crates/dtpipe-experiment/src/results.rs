@@ -644,8 +644,8 @@ impl ExperimentResults {
         }
         md.push_str(&format!(
             "\n## Learning curves\n\nRollout success at each kept checkpoint ({} episodes per \
-             point and seed, eval seed {}; seeds pooled), and the validation loss logged there \
-             (first seed).\n\n![learning curves](curves.png)\n\n",
+             point and seed, eval seed {}; seeds pooled, 95% Wilson interval), and the validation \
+             loss logged there (first seed).\n\n![learning curves](curves.png)\n\n",
             e.curve.episodes, e.curve.seed
         ));
         let steps: std::collections::BTreeSet<u64> = self
@@ -673,8 +673,8 @@ impl ExperimentResults {
                     md.push_str(" |");
                 } else {
                     md.push_str(&format!(
-                        " {:.0}% ({k}/{n}){} |",
-                        100.0 * k as f64 / n as f64,
+                        " {}{} |",
+                        Rate::new(k, n).text(),
                         val.map(|v| format!(", val {v:.3}")).unwrap_or_default()
                     ));
                 }
