@@ -403,6 +403,12 @@ fn shards_merge_into_the_report_of_one_run() {
     eval(&d("a.json"), "1", &["--episodes-range", "0:2"]);
     eval(&d("b.json"), "2", &["--episodes-range", "2:5"]);
     let a = read(&d("a.json"));
+    let here = dtpipe_core::machine::this_machine();
+    assert_eq!(a["throughput"]["machines"], serde_json::json!([here]));
+    // As if shard b had run on another node: the merged report names both machines.
+    let mut b = read(&d("b.json"));
+    b["throughput"]["machines"] = serde_json::json!(["Another CPU, 64 CPUs"]);
+    std::fs::write(d("b.json"), serde_json::to_string_pretty(&b).unwrap()).unwrap();
     assert_eq!(a["episodes_range"], serde_json::json!([0, 2]));
     assert_eq!(a["episodes_total"], 5);
     assert_eq!(a["results"][0]["requested"], 2);
@@ -423,6 +429,8 @@ fn shards_merge_into_the_report_of_one_run() {
     }
     assert!(merged.get("episodes_range").is_none());
     assert_eq!(merged["workers"], 3);
+    let both: std::collections::BTreeSet<&str> = ["Another CPU, 64 CPUs", here].into();
+    assert_eq!(merged["throughput"]["machines"], serde_json::json!(both));
     // Batching as-ready runs the same episodes as the lockstep default.
     eval(&d("as-ready.json"), "2", &["--batching", "as-ready"]);
     assert_eq!(read(&d("as-ready.json"))["results"], whole["results"]);

@@ -64,6 +64,17 @@ fn train_from_a_toml_file_then_resume_with_more_steps() {
     );
     let steps = logged_steps(&run);
     assert_eq!(steps, vec![4, 6, 8, 12]);
+    // Each row's samples per second names the machine that measured it.
+    let metrics = dtpipe_core::read_metrics(&run).unwrap();
+    assert_eq!(metrics.len(), 4);
+    for row in &metrics {
+        assert_eq!(
+            row.machine.as_deref(),
+            Some(dtpipe_core::machine::this_machine()),
+            "step {}",
+            row.step
+        );
+    }
 
     // Flags win over the file; --resume keeps the schedule and extends it.
     let out = dtpipe_ok(&["train", "--config", s(&config), "--resume", "--steps", "16"]);

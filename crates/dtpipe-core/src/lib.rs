@@ -1,7 +1,8 @@
 //! The shared vocabulary and contracts of dtpipe: what two stages must agree on, defined once.
 //!
 //! Episodes, reward shaping and returns-to-go, statistics, the token (`s_t ‖ a_{t−1} ‖ R̂_t` and
-//! its previous-action rule), the run config and checkpoint naming, and the policy's metadata.
+//! its previous-action rule), the run config and checkpoint naming, the policy's metadata, and
+//! the machine a timing was measured on.
 //! The dataset builder and the runtime assemble tokens with the same function; the trainer
 //! writes the run config and the export and runtime read the same types; the reward an
 //! evaluation decrements is exactly the one the dataset was built with. `schemas/` documents
@@ -16,6 +17,7 @@ pub mod atomic;
 pub mod config;
 pub mod episode;
 pub mod error;
+pub mod machine;
 pub mod policy;
 pub mod reward;
 pub mod run;

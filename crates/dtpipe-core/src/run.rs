@@ -59,6 +59,10 @@ pub struct MetricsRow {
     pub samples_per_s: f64,
     /// Share of wall time spent waiting for the data loader since the previous line.
     pub data_wait: f64,
+    /// The machine that measured `samples_per_s` ([`crate::machine::this_machine`]); absent
+    /// from rows written before dtpipe recorded it.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub machine: Option<String>,
 }
 
 /// The rows of a run's `metrics.jsonl`, oldest first (none before the first is logged).

@@ -100,6 +100,11 @@ pub struct Throughput {
     pub policy_ms_per_step: f64,
     /// Share of wall time spent in policy steps.
     pub policy_share: f64,
+    /// The machines that measured these numbers ([`dtpipe_core::machine::this_machine`]; a
+    /// merged report's shards may have run on several); absent from reports written before
+    /// dtpipe recorded them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub machines: Vec<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -204,6 +209,7 @@ impl Report {
                     0.0
                 },
                 policy_share: if wall_s > 0.0 { act_s / wall_s } else { 0.0 },
+                machines: vec![dtpipe_core::machine::this_machine().to_string()],
             },
             faults: Faults {
                 retries: outcome.retries,
@@ -259,7 +265,7 @@ impl Report {
         let _ = writeln!(
             out,
             "{} env steps in {:.1} s ({:.0} steps/s, {} workers); policy {:.2} ms/step, {:.1}% of \
-             wall time; {} episode re-runs, {} worker restarts{}",
+             wall time; {} episode re-runs, {} worker restarts{}{}",
             t.env_steps,
             t.wall_s,
             t.env_steps_per_s,
@@ -268,6 +274,11 @@ impl Report {
             100.0 * t.policy_share,
             self.faults.retries,
             self.faults.restarts,
+            if t.machines.is_empty() {
+                String::new()
+            } else {
+                format!("; on {}", t.machines.join(" and "))
+            },
             if self.complete {
                 ""
             } else {
@@ -410,6 +421,12 @@ pub fn merge(reports: &[Report], names: &[String]) -> Result<Report> {
                 0.0
             },
             policy_share: if wall_s > 0.0 { policy_s / wall_s } else { 0.0 },
+            machines: reports
+                .iter()
+                .flat_map(|r| r.throughput.machines.iter().cloned())
+                .collect::<std::collections::BTreeSet<_>>()
+                .into_iter()
+                .collect(),
         },
         faults: Faults {
             retries: reports.iter().map(|r| r.faults.retries).sum(),

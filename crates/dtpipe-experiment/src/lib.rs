@@ -12,13 +12,16 @@
 //! is done, and what the outputs say together.
 
 pub mod carry;
-pub mod machine;
 pub mod plan;
 pub mod plot;
 pub mod record;
 pub mod results;
 pub mod runner;
 pub mod spec;
+
+/// Which machine ran a stage (defined in `dtpipe-core`, where the trainer and the evaluation
+/// name theirs too).
+pub use dtpipe_core::machine;
 
 pub use plan::{Plan, RunPlan};
 pub use record::Recorded;

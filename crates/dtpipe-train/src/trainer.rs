@@ -777,6 +777,7 @@ impl Interval {
             } else {
                 0.0
             },
+            machine: Some(dtpipe_core::machine::this_machine().to_string()),
         }
     }
 }

@@ -1,4 +1,5 @@
-//! Which machine ran a stage, so that a wall time in a results table names its CPU.
+//! Which machine ran a stage, so that a timing (a results table's wall time, a training's
+//! samples per second, an evaluation's env steps per second) names its CPU.
 //!
 //! A cloud VM's "model name" is often only the vendor's family ("AMD EPYC"), which hides the
 //! generation that sets training speed (and, through the kernels libtorch picks, the last bits
