@@ -103,31 +103,27 @@ fn check(text: &str, q: &Quotable) -> Vec<String> {
     let curve = Regex::new(r"(?:^|[^\d.])(\d+(?: / (?:\d+|–)){2,})").unwrap();
 
     let mut problems = Vec::new();
+    let mut not_a_result = |whole: regex::Match| {
+        problems.push(format!(
+            "line {}: `{}` is not a result in results/*/results.json",
+            line_of(whole.start()),
+            whole.as_str()
+        ))
+    };
     let mut counted = Vec::new();
     for m in with_count.captures_iter(&flat) {
         let whole = m.get(0).unwrap();
         counted.push(whole.range());
         let quoted = format!("{}/{} · {}% [{}, {}]", &m[1], &m[2], &m[3], &m[4], &m[5]);
         if !q.rates.contains(&quoted) {
-            problems.push(format!(
-                "line {}: `{}` is not a result in results/*/results.json",
-                line_of(whole.start()),
-                whole.as_str()
-            ));
+            not_a_result(whole);
         }
     }
     for m in alone.captures_iter(&flat) {
         let whole = m.get(0).unwrap();
-        if counted.iter().any(|r| r.contains(&whole.start())) {
-            continue;
-        }
         let quoted = format!("{}% [{}, {}]", &m[1], &m[2], &m[3]);
-        if !q.rates_alone.contains(&quoted) {
-            problems.push(format!(
-                "line {}: `{}` is not a result in results/*/results.json",
-                line_of(whole.start()),
-                whole.as_str()
-            ));
+        if !counted.iter().any(|r| r.contains(&whole.start())) && !q.rates_alone.contains(&quoted) {
+            not_a_result(whole);
         }
     }
     for m in curve.captures_iter(&flat) {
