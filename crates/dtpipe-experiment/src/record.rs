@@ -361,6 +361,23 @@ seed = 2
         assert_eq!(row(40), "| 40 | 1/2 · 50.0% [9.5, 90.5] | |");
     }
 
+    /// What a document may quote (`ExperimentResults::rates`) covers the pooled curve points the
+    /// curve table shows, not only each seed's.
+    #[test]
+    fn the_quotable_rates_include_the_curve_tables_pooled_points() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = plan(tmp.path(), 3);
+        let mut r = with_first_run_finished(&p);
+        let mut second = r.methods[0].seeds[0].clone();
+        second.seed = 1;
+        second.curve[0].success = Rate::new(2, 2);
+        r.methods[0].seeds.push(second);
+        let pooled = Rate::new(3, 4);
+        let md = r.markdown(&p, "dtpipe experiment t.toml");
+        assert!(md.contains(&pooled.text()), "{md}");
+        assert!(r.rates().contains(&pooled));
+    }
+
     #[test]
     fn the_runs_table_names_each_runs_machines_and_lists_them() {
         let tmp = tempfile::tempdir().unwrap();

@@ -452,14 +452,22 @@ fn minutes(s: f64) -> String {
 
 impl ExperimentResults {
     /// Every success rate results.md shows: each run's curve points and fresh-episode finals,
-    /// each row's pooled numbers (the curve's choice, last, best validation) and the sweep's
-    /// rows. What a document may quote from these results.
+    /// each row's pooled numbers (curve points; the curve's choice, last, best validation) and
+    /// the sweep's rows. What a document may quote from these results.
     pub fn rates(&self) -> Vec<Rate> {
         let mut rates = Vec::new();
         for method in &self.methods {
+            let mut steps = BTreeSet::new();
             for seed in &method.seeds {
                 rates.extend(seed.curve.iter().map(|p| p.success.clone()));
                 rates.extend(seed.finals.iter().map(|f| f.success.clone()));
+                steps.extend(seed.curve.iter().map(|p| p.step));
+            }
+            if method.seeds.len() > 1 {
+                rates.extend(steps.into_iter().map(|step| {
+                    let (k, n) = pooled_at(method, step);
+                    Rate::new(k, n)
+                }));
             }
             rates.extend(method.selected.clone());
             for checkpoint in ["best rollout", "last", "best validation"] {
