@@ -454,3 +454,56 @@ fn a_missing_python_is_a_clear_error() {
         "{err}"
     );
 }
+
+/// Evaluation steps with the lean reply (`Worker::step_observed`: obs, reward, success and done,
+/// the floats as raw float64), collection records the full one. Driven by a collected demo's
+/// actions from its first state, the evaluation path observes exactly what the file recorded:
+/// the obs the policy was trained on, bit for bit, and the same rewards.
+#[test]
+fn evaluation_steps_observe_what_collect_recorded() {
+    common::require_venv();
+    let _sim = SIM.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("lift_ph.hdf5");
+    dtpipe_ok(&[
+        "collect", "--task", "lift", "--tier", "ph", "--episodes", "1", "--horizon", "100",
+        "--workers", "1", "--seed", "9", "--output", s(&out),
+    ]);
+    let file = RobomimicFile::open(&out).unwrap();
+    let rec = file.read_record("demo_0").unwrap();
+    let env_args: serde_json::Value = serde_json::from_str(file.env_args()).unwrap();
+
+    let python = dtpipe_envs::find_python(None).unwrap();
+    let mut worker = dtpipe_envs::Worker::spawn(&dtpipe_envs::WorkerConfig::new(python)).unwrap();
+    worker
+        .make(&dtpipe_envs::EnvSetup::EnvArgs(env_args))
+        .unwrap();
+    let first = rec.states.row(0).to_vec();
+    worker
+        .reset_to(&dtpipe_envs::ResetTo {
+            state: &first,
+            model_xml: Some(&rec.model_file),
+            initial_state: Some(&first),
+            gripper_action: Some(&[0.0]),
+        })
+        .unwrap();
+    let steps = rec.actions.nrows();
+    assert!(steps > 10, "{steps}");
+    for t in 0..steps {
+        let action = rec.actions.row(t).to_vec();
+        let step = worker.step_observed(&action).unwrap();
+        assert_eq!(step.reward, rec.rewards[t], "step {t}");
+        assert_eq!(step.success, rec.rewards[t] >= 1.0, "step {t}");
+        assert_eq!(step.obs.len(), rec.next_obs.len());
+        for (key, recorded) in &rec.next_obs {
+            let seen = &step.obs[key];
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(seen),
+                bits(&recorded.row(t).to_vec()),
+                "next_obs/{key} at step {t}"
+            );
+        }
+    }
+    worker.close();
+}

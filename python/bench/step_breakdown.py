@@ -13,12 +13,15 @@ episodes, each episode's reset spread over its steps):
 - `plain robosuite`: an env built from the same env_args as the worker's (the worker's own
   builder: `robosuite.make` with them), `env.reset()` then `env.step(action)` and nothing else;
   its obs are robosuite's own step dict.
-- `our worker` (`op_reset`, then `op_step` each step) and its parts: the episode's `reset`
-  (`op_reset`); `env.step`; `sim.forward` (the obs must be those of the final state, as
-  robomimic's datasets hold); the obs recompute (two forced observable updates and the dict of
-  lists); `reward` and `success` (both recomputed from the final state); the flattened sim
-  `state` and the `gripper_action` (only collection needs them); then JSON-encoding the reply as
-  the worker's framing does.
+- `our worker` (the evaluation's requests: `op_reset` asked for the obs only, then `op_step`
+  asked for obs, reward, success and done) and its parts: the episode's `reset`; `env.step`;
+  `sim.forward` (the obs must be those of the final state, as robomimic's datasets hold); the
+  obs recompute (two forced observable updates and the dict of arrays); `reward` and `success`
+  (both recomputed from the final state); then encoding the reply as the worker's framing does
+  (protocol 2: JSON, then the obs as float64).
+- Beside it, not part of its total: what only a collection's full reply adds (the flattened sim
+  `state` and the `gripper_action`), and protocol 1's encoding of that full reply (every float
+  as JSON text), for comparison with the encoding above.
 - `dtpipe eval, 1 worker`: the evaluation's `wall_s / env_steps`, and its parts: the requests'
   time inside the served worker (its trace: resets, their `info`, steps), the policy (the
   report's), and the rest: pipe, framing, JSON on both sides, Rust's threads and the wait.
@@ -88,7 +91,7 @@ def main():
 
     import numpy as np
 
-    from dtpipe_sim.worker import SimWorker
+    from dtpipe_sim.worker import SimWorker, encode_response
 
     throughput, trace = (None, None) if args.no_eval else run_traced_eval(args)
 
@@ -103,14 +106,16 @@ def main():
     else:
         episodes = [(seed, np.asarray(actions)) for seed, actions in episodes_of(trace)]
     # One-time costs (first reset and step) out of the timing.
-    worker.op_reset({"seed": episodes[0][0]})
-    worker.op_step({"action": [0.0] * action_dim})
+    eval_step = ["obs", "reward", "success", "done"]
+    worker.op_reset({"seed": episodes[0][0], "reply": ["obs"]})
+    worker.op_step({"action": [0.0] * action_dim, "reply": eval_step})
     plain.reset()
     plain.step(np.zeros(int(plain.action_dim)))
 
-    parts = ["reset", "env.step", "sim.forward", "obs recompute", "reward", "success", "state",
-             "gripper_action", "JSON encode"]
-    per_episode = {k: [] for k in ["plain robosuite", "our worker", *parts]}
+    parts = ["reset", "env.step", "sim.forward", "obs recompute", "reward", "success",
+             "encode (protocol 2)"]
+    beside = ["collection only: state, gripper_action", "protocol 1: JSON of the full reply"]
+    per_episode = {k: [] for k in ["plain robosuite", "our worker", *parts, *beside]}
     env = worker.env
     for seed, actions in episodes:
         steps = len(actions)
@@ -122,10 +127,10 @@ def main():
             plain.step(a)
         per_episode["plain robosuite"].append((time.perf_counter() - t0) / steps)
         # Our worker's step, part by part (the body of SimWorker.op_step, timed).
-        acc = dict.fromkeys(parts, 0.0)
-        t_all = time.perf_counter()
-        worker.op_reset({"seed": seed})
-        acc["reset"] = time.perf_counter() - t_all
+        acc = dict.fromkeys(parts + beside, 0.0)
+        t = time.perf_counter()
+        worker.op_reset({"seed": seed, "reply": ["obs"]})
+        acc["reset"] = time.perf_counter() - t
         for a in actions:
             t = time.perf_counter()
             env.step(a)
@@ -138,19 +143,25 @@ def main():
             t4 = time.perf_counter()
             success = bool(env._check_success())
             t5 = time.perf_counter()
-            state = worker._state()
+            encode_response({"ok": True, "obs": obs, "reward": reward, "success": success,
+                             "done": False})
             t6 = time.perf_counter()
-            grip = worker._gripper_action()
+            state, grip = worker._state(), worker._gripper_action()
             t7 = time.perf_counter()
-            reply = {"ok": True, "obs": obs, "reward": reward, "success": success, "done": False,
-                     "state": state, "gripper_action": grip}
-            json.dumps(reply, allow_nan=False, separators=(",", ":")).encode("utf-8")
+            full = {"ok": True, "obs": {k: v.tolist() for k, v in obs.items()}, "reward": reward,
+                    "success": success, "done": False, "state": state.tolist(),
+                    "gripper_action": grip.tolist()}
             t8 = time.perf_counter()
+            json.dumps(full, allow_nan=False, separators=(",", ":")).encode("utf-8")
+            t9 = time.perf_counter()
             for k, (x, y) in zip(parts[1:], [(t, t1), (t1, t2), (t2, t3), (t3, t4), (t4, t5),
-                                          (t5, t6), (t6, t7), (t7, t8)]):
+                                          (t5, t6)]):
                 acc[k] += y - x
-        per_episode["our worker"].append((time.perf_counter() - t_all) / steps)
-        for k in parts:
+            acc[beside[0]] += t7 - t6
+            # protocol 1 built lists (the conversion) and printed them
+            acc[beside[1]] += t9 - t7
+        per_episode["our worker"].append(sum(acc[k] for k in parts) / steps)
+        for k in parts + beside:
             per_episode[k].append(acc[k] / steps)
 
     ms = {k: 1e3 * statistics.median(v) for k, v in per_episode.items()}
@@ -173,6 +184,8 @@ def main():
         print(f"| {k} | {ms[k]:.2f} | {ms[k] / base:.2f} |")
     for k in parts:
         print(f"| &nbsp;&nbsp;{k} | {ms[k]:.2f} | {ms[k] / base:.2f} |")
+    for k in beside:
+        print(f"| ({k}) | {ms[k]:.2f} | {ms[k] / base:.2f} |")
     if eval_row:
         served = eval_row["served_ms"]
         rest = eval_row["ms_per_step"] - sum(served.values()) - eval_row["policy_ms"]
@@ -181,7 +194,7 @@ def main():
                 ("served worker: info", served["info"], "&nbsp;&nbsp;"),
                 ("served worker: step", served["step"], "&nbsp;&nbsp;"),
                 ("policy", eval_row["policy_ms"], "&nbsp;&nbsp;"),
-                ("rest: pipe, framing, JSON, Rust threads, wait", rest, "&nbsp;&nbsp;")]
+                ("rest: pipe, framing, decoding, Rust threads, wait", rest, "&nbsp;&nbsp;")]
         for name, v, indent in rows:
             print(f"| {indent}{name} | {v:.2f} | {v / base:.2f} |")
     if args.json:

@@ -15,8 +15,37 @@ class WorkerError(RuntimeError):
     """The worker answered ok:false."""
 
 
+PROTOCOL_VERSION = 2
+
+
+def decode_response(payload: bytes):
+    """A response payload -> the response object, its binary float arrays put back in place as
+    lists (`state`, `obs` -> {key: [...]}, ...), as a protocol-1 JSON response held them."""
+    end = payload.find(b"\0")
+    if end < 0:
+        return json.loads(payload.decode("utf-8"))
+    response = json.loads(payload[:end].decode("utf-8"))
+    binary = payload[end + 1 :]
+    layout = response.pop("f64")
+    total = sum(count for _, count in layout)
+    if len(binary) != 8 * total:
+        raise ValueError(f"binary section of {len(binary)} bytes; 'f64' lists {total} values")
+    values = struct.unpack(f"<{total}d", binary)
+    offset = 0
+    for name, count in layout:
+        array = list(values[offset : offset + count])
+        offset += count
+        if name.startswith("obs/"):
+            response.setdefault("obs", {})[name[len("obs/") :]] = array
+        else:
+            response[name] = array
+    return response
+
+
 class WorkerClient:
-    def __init__(self, python=None, env=None):
+    def __init__(self, python=None, env=None, declare=True):
+        """Starts a worker; `declare` sends the ping that declares this client's protocol, which
+        the worker needs before any op but `ping` and `close`."""
         child_env = dict(os.environ if env is None else env)
         child_env.setdefault("MUJOCO_GL", "disable")
         self.proc = subprocess.Popen(
@@ -26,6 +55,11 @@ class WorkerClient:
             stderr=subprocess.DEVNULL if child_env.get("DTPIPE_SIM_QUIET") else None,
             env=child_env,
         )
+        if declare:
+            reply = self.request("ping", protocol=PROTOCOL_VERSION)
+            if reply != {"ok": True, "protocol": PROTOCOL_VERSION}:
+                self.close()
+                raise WorkerError(f"the worker refused protocol {PROTOCOL_VERSION}: {reply}")
 
     def send_raw(self, payload: bytes):
         self.proc.stdin.write(struct.pack("<I", len(payload)) + payload)
@@ -39,7 +73,7 @@ class WorkerClient:
         payload = self.proc.stdout.read(length)
         if len(payload) < length:
             raise EOFError("worker closed stdout inside a frame")
-        return json.loads(payload.decode("utf-8"))
+        return decode_response(payload)
 
     def request(self, op, **fields):
         """Sends one request and returns the raw response object (ok true or false)."""

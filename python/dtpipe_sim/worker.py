@@ -1,8 +1,11 @@
 """A robosuite env worker driven over stdin/stdout (`python -m dtpipe_sim.worker`).
 
 Every message in both directions is a frame: a 4-byte little-endian unsigned length, then
-that many bytes of UTF-8 JSON holding one object. The protocol is specified in
-schemas/env-protocol.md; this module is its reference implementation.
+that many bytes of payload: UTF-8 JSON holding one object, which in a response may be followed
+by a NUL byte and the response's float arrays as little-endian float64 (so they cross the pipe
+bit for bit without being printed and parsed as text). A client declares the protocol it speaks
+in its first `ping`. The protocol is specified in schemas/env-protocol.md; this module is its
+reference implementation.
 
 stdout carries frames only. robosuite and MuJoCo print and log freely, so the frame
 stream gets a private duplicate of fd 1 and fd 1 itself (and sys.stdout) is pointed at
@@ -22,7 +25,15 @@ import time
 import traceback
 from copy import deepcopy
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
+# Ops a client may send before declaring its protocol: `ping` declares it, and `close` lets any
+# client shut the worker down.
+UNDECLARED_OPS = ("ping", "close")
+
+# What a `step` and a `reset` can reply, in reply order; a request's `reply` picks a subset
+# (evaluation needs no state, collection needs all).
+STEP_FIELDS = ("obs", "reward", "success", "done", "state", "gripper_action")
+RESET_FIELDS = ("obs", "state", "model_xml")
 MAX_FRAME_BYTES = 64 * 1024 * 1024
 
 # Short task names used on dtpipe's command line -> robosuite env names.
@@ -128,10 +139,62 @@ class FrameStream:
             raise EOFError(f"stdin closed inside a frame ({len(payload)} of {length} bytes)")
         return payload
 
-    def write_frame(self, obj):
-        data = json.dumps(obj, allow_nan=False, separators=(",", ":")).encode("utf-8")
-        self.writer.write(struct.pack("<I", len(data)) + data)
+    def write_frame(self, payload):
+        self.writer.write(struct.pack("<I", len(payload)) + payload)
         self.writer.flush()
+
+
+def encode_response(response):
+    """A response object -> its payload bytes.
+
+    Every numpy array among the response's values (and among its `obs` object's values) goes
+    into the binary section, in order, named in the JSON's `f64` list (`state`,
+    `obs/<key>`, ...); everything else stays JSON. Raises ValueError for NaN or infinity,
+    in the JSON or in the arrays (a blown-up simulation), which JSON could not carry either.
+    """
+    head, arrays = {}, []
+    for key, value in response.items():
+        if key == "obs" and isinstance(value, dict):
+            arrays.extend((f"obs/{k}", v) for k, v in value.items())
+        elif _is_array(value):
+            arrays.append((key, value))
+        else:
+            head[key] = value
+    if not arrays:
+        return json.dumps(head, allow_nan=False, separators=(",", ":")).encode("utf-8")
+    import numpy as np
+
+    values = np.concatenate([np.ravel(np.asarray(a, dtype=np.float64)) for _, a in arrays])
+    if not np.all(np.isfinite(values)):
+        bad = [name for name, a in arrays if not np.all(np.isfinite(a))]
+        raise ValueError(f"non-finite values in {', '.join(bad)}")
+    head["f64"] = [[name, int(np.size(a))] for name, a in arrays]
+    text = json.dumps(head, allow_nan=False, separators=(",", ":")).encode("utf-8")
+    # Valid JSON text never holds a NUL byte, so the first NUL ends it.
+    return text + b"\0" + values.astype("<f8", copy=False).tobytes()
+
+
+def _is_array(value):
+    # numpy is imported by robosuite before any op returns an array; checking the module table
+    # keeps this file importable (and the BLAS pin effective) without it.
+    np = sys.modules.get("numpy")
+    return np is not None and isinstance(value, np.ndarray)
+
+
+def _reply_fields(req, allowed, op):
+    """The fields a request asks its reply to carry (`reply`; all of `allowed` by default)."""
+    fields = req.get("reply")
+    if fields is None:
+        return set(allowed)
+    if not isinstance(fields, list) or not all(isinstance(f, str) for f in fields):
+        raise RequestError("'reply' must be a list of field names")
+    unknown = [f for f in fields if f not in allowed]
+    if unknown:
+        raise RequestError(
+            f"'reply' names {', '.join(map(repr, unknown))}, which '{op}' does not reply; "
+            f"it can reply {', '.join(allowed)}"
+        )
+    return set(fields)
 
 
 def _floats(values):
@@ -163,6 +226,8 @@ class SimWorker:
         self.env_args = None
         self.task = None
         self.closing = False
+        # The protocol the client declared in its ping (None until it has).
+        self.client_protocol = None
 
     # ----- env construction -------------------------------------------------------------
 
@@ -253,15 +318,17 @@ class SimWorker:
 
         env = self.env
         # Two forced updates: in the first, observables derived from others (object-to-eef)
-        # read the cache before their inputs are refreshed.
-        env._get_observations(force_update=True)
+        # read the cache before their inputs are refreshed. The first needs no obs dict
+        # (robosuite's _get_observations(force_update=True) is this update, then the dict).
+        env._update_observables(force=True)
         raw = env._get_observations(force_update=True)
-        out = {"object": _floats(np.ravel(raw["object-state"]))}
+        # Copies: the values may be robosuite's cached arrays, which the next update rewrites.
+        out = {"object": np.array(np.ravel(raw["object-state"]), dtype=np.float64)}
         for robot in env.robots:
             prefix = robot.robot_model.naming_prefix
             for key, value in raw.items():
                 if key.startswith(prefix) and key not in out and not key.endswith("proprio-state"):
-                    out[key] = _floats(np.ravel(value))
+                    out[key] = np.array(np.ravel(value), dtype=np.float64)
         return out
 
     def _object_layout(self):
@@ -278,7 +345,7 @@ class SimWorker:
         return layout
 
     def _state(self):
-        return _floats(self.env.sim.get_state().flatten())
+        return self.env.sim.get_state().flatten()
 
     def _compile_model(self, xml):
         """Rebuild the sim from a model XML as robomimic's reset_to does (edit_model_xml
@@ -287,8 +354,10 @@ class SimWorker:
         self.env.sim.reset()
 
     def _gripper_action(self):
+        import numpy as np
+
         robot = self.env.robots[0]
-        return _floats(robot.gripper["right"].current_action)
+        return np.array(robot.gripper["right"].current_action, dtype=np.float64)
 
     def _seed(self, seed):
         import numpy as np
@@ -329,6 +398,15 @@ class SimWorker:
     # ----- ops --------------------------------------------------------------------------
 
     def op_ping(self, req):
+        declared = req.get("protocol")
+        if declared is not None:
+            if declared != PROTOCOL_VERSION:
+                raise RequestError(
+                    f"the client speaks env protocol {declared!r}; this worker speaks "
+                    f"{PROTOCOL_VERSION} (the venv's dtpipe_sim and the dtpipe binary come "
+                    "from different versions: rerun scripts/setup.sh from the dtpipe checkout)"
+                )
+            self.client_protocol = declared
         return {"protocol": PROTOCOL_VERSION}
 
     def op_make(self, req):
@@ -354,7 +432,7 @@ class SimWorker:
             "env_args": deepcopy(stored),
             "action_dim": int(env.action_dim),
             "obs_keys": {k: len(v) for k, v in obs.items()},
-            "state_dim": len(self._state()),
+            "state_dim": int(self._state().shape[0]),
         }
 
     def op_reset(self, req):
@@ -365,6 +443,7 @@ class SimWorker:
         rebuild = req.get("rebuild", False)
         if not isinstance(rebuild, bool):
             raise RequestError("'rebuild' must be true or false")
+        fields = _reply_fields(req, RESET_FIELDS, "reset")
         self._seed(seed)
         env.reset()
         xml = env.sim.model.get_xml()
@@ -378,7 +457,8 @@ class SimWorker:
             env.sim.set_state_from_flattened(state)
             env.sim.forward()
             self._resync_controllers(None, None)
-        return {"obs": self._obs(), "state": self._state(), "model_xml": xml}
+        parts = {"obs": self._obs, "state": self._state, "model_xml": lambda: xml}
+        return {name: parts[name]() for name in RESET_FIELDS if name in fields}
 
     def op_reset_to(self, req):
         env = self._require_env()
@@ -428,19 +508,21 @@ class SimWorker:
         if "action" not in req:
             raise RequestError("'step' needs 'action'")
         action = _float_list(req["action"], "action", int(env.action_dim))
+        fields = _reply_fields(req, STEP_FIELDS, "step")
         _raw, _reward, done, _info = env.step(action)
         # robosuite's step obs are sampled at a drifting physics substep (mm behind the final
         # state), and after mj_step the kinematics lag qpos by one substep. robomimic's
         # datasets hold obs computed from each stored state (as reset_to does), so do that.
         env.sim.forward()
-        return {
-            "obs": self._obs(),
-            "reward": float(env.reward()),  # of the final state, as robomimic's datasets
-            "success": bool(env._check_success()),
-            "done": bool(done),
-            "state": self._state(),
-            "gripper_action": self._gripper_action(),
+        parts = {
+            "obs": self._obs,
+            "reward": lambda: float(env.reward()),  # of the final state, as robomimic's datasets
+            "success": lambda: bool(env._check_success()),
+            "done": lambda: bool(done),
+            "state": self._state,
+            "gripper_action": self._gripper_action,
         }
+        return {name: parts[name]() for name in STEP_FIELDS if name in fields}
 
     def op_get_state(self, req):
         self._require_env()
@@ -463,7 +545,7 @@ class SimWorker:
             "timestep": int(env.timestep),
             "control_freq": float(env.control_freq),
             "gripper_speed": float(robot.gripper["right"].speed),
-            "gripper_action": self._gripper_action(),
+            "gripper_action": _floats(self._gripper_action()),
             "object_layout": self._object_layout(),
             # The flattened state is [time, qpos (nq), qvel (nv)]; free joints (loose objects)
             # get their own replay tolerance on velocity, so say where they are.
@@ -508,6 +590,16 @@ class SimWorker:
         handler = getattr(self, f"op_{op}", None)
         if handler is None:
             return {"ok": False, "error": f"unknown op '{op}'"}
+        if self.client_protocol is None and op not in UNDECLARED_OPS:
+            return {
+                "ok": False,
+                "error": (
+                    f"this worker speaks env protocol {PROTOCOL_VERSION}, and the client has not "
+                    f"declared it: send {{\"op\": \"ping\", \"protocol\": {PROTOCOL_VERSION}}} "
+                    "first (replies carry their float arrays in a binary section that a protocol-1 "
+                    "client cannot read; see schemas/env-protocol.md)"
+                ),
+            }
         try:
             started = time.perf_counter()
             result = handler(req)
@@ -536,9 +628,10 @@ def serve(stream, worker):
             return
         response = worker.handle(payload)
         try:
-            stream.write_frame(response)
+            encoded = encode_response(response)
         except ValueError as exc:  # NaN or inf from a blown-up simulation
-            stream.write_frame({"ok": False, "error": f"response not serialisable: {exc}"})
+            encoded = encode_response({"ok": False, "error": f"response not serialisable: {exc}"})
+        stream.write_frame(encoded)
         if worker.closing:
             if worker.env is not None:
                 worker.env.close()

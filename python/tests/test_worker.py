@@ -30,7 +30,7 @@ LIFT_OBS_DIMS = {
 
 
 def assert_serving(client):
-    assert client.request("ping") == {"ok": True, "protocol": 1}
+    assert client.request("ping") == {"ok": True, "protocol": 2}
 
 
 def rollout(client, seed, steps, rng, rebuild=False):
@@ -75,6 +75,11 @@ def test_ping_and_ops_before_make():
         (b'{"op": "reset", "seed": 1, "rebuild": "yes"}', "'rebuild'"),
         (b'{"op": "reset_to", "state": [0.0, 1.0]}', "has 2 values"),
         (b'{"op": "make", "task": "stack"}', "unknown task"),
+        (b'{"op": "step", "action": [0, 0, 0, 0, 0, 0, 0], "reply": "obs"}', "'reply' must be a list"),
+        (b'{"op": "step", "action": [0, 0, 0, 0, 0, 0, 0], "reply": ["obs", "torque"]}',
+         "'torque', which 'step' does not reply"),
+        (b'{"op": "reset", "seed": 1, "reply": ["reward"]}', "which 'reset' does not reply"),
+        (b'{"op": "ping", "protocol": 1}', "the client speaks env protocol 1"),
     ],
 )
 def test_bad_requests_answer_errors_and_keep_serving(lift_worker, payload, message):
@@ -83,6 +88,71 @@ def test_bad_requests_answer_errors_and_keep_serving(lift_worker, payload, messa
     assert response["ok"] is False
     assert message in response["error"]
     assert_serving(lift_worker)
+
+
+def test_a_client_that_did_not_declare_its_protocol_is_refused():
+    with WorkerClient(declare=False) as client:
+        # A protocol-1 client pings without declaring; it learns the worker's protocol.
+        assert client.request("ping") == {"ok": True, "protocol": 2}
+        for op in ("make", "step", "get_state"):
+            response = client.request(op, task="lift")
+            assert response["ok"] is False
+            assert "speaks env protocol 2" in response["error"]
+            assert '{"op": "ping", "protocol": 2}' in response["error"]
+        assert client.request("ping", protocol=3)["ok"] is False
+        assert client.request("ping", protocol=2) == {"ok": True, "protocol": 2}
+        response = client.request("get_state")
+        assert response["ok"] is False and "make" in response["error"]  # now served
+        assert client.request("close") == {"ok": True}
+
+
+def test_float_arrays_travel_as_float64_after_the_json(lift_worker):
+    lift_worker.call("reset", seed=2)
+    lift_worker.send_raw(json.dumps({"op": "step", "action": [0.2] * 7}).encode())
+    header = lift_worker.proc.stdout.read(4)
+    payload = lift_worker.proc.stdout.read(struct.unpack("<I", header)[0])
+    text, binary = payload.split(b"\0", 1)
+    head = json.loads(text)
+    layout = dict(head["f64"])
+    assert layout["state"] == 32 and layout["gripper_action"] == 2
+    assert {k[len("obs/"):]: n for k, n in layout.items() if k.startswith("obs/")} == LIFT_OBS_DIMS
+    assert len(binary) == 8 * sum(layout.values())
+    assert set(head) == {"ok", "reward", "success", "done", "f64"}
+    values = np.frombuffer(binary, "<f8")
+    names = [name for name, _ in head["f64"]]
+    start = sum(n for name, n in head["f64"][: names.index("state")])
+    state = values[start : start + 32]
+    # The bits the simulator holds: the same state restored gives it back exactly.
+    assert lift_worker.call("get_state")["state"] == state.tolist()
+
+
+def test_a_reply_carries_only_the_fields_asked_for(lift_worker):
+    """Evaluation asks `step` for obs, reward, success and done; they are the values of the
+    full reply (collection's) for the same seed and actions, bit for bit."""
+    eval_fields = ["obs", "reward", "success", "done"]
+    rng = np.random.default_rng(4)
+    actions = np.clip(rng.normal(0.0, 0.5, (25, 7)), -1, 1).tolist()
+    full = [lift_worker.call("reset", seed=6)]
+    full += [lift_worker.call("step", action=a) for a in actions]
+    lean = [lift_worker.call("reset", seed=6, reply=["obs"])]
+    lean += [lift_worker.call("step", action=a, reply=eval_fields) for a in actions]
+    assert set(lean[0]) == {"ok", "obs"} and lean[0]["obs"] == full[0]["obs"]
+    for f, e in zip(full[1:], lean[1:]):
+        assert set(e) == {"ok", *eval_fields}
+        assert {k: f[k] for k in eval_fields} == {k: e[k] for k in eval_fields}
+    # Asking for nothing is allowed: the step still happens.
+    before = lift_worker.call("get_state")["state"]
+    assert lift_worker.call("step", action=[0.0] * 7, reply=[]) == {"ok": True}
+    assert lift_worker.call("get_state")["state"] != before
+
+
+def test_non_finite_arrays_are_not_sent():
+    from dtpipe_sim.worker import encode_response
+
+    ok = encode_response({"ok": True, "state": np.array([1.0, 2.0]), "obs": {"a": np.ones(3)}})
+    assert ok.split(b"\0")[0] == b'{"ok":true,"f64":[["state",2],["obs/a",3]]}'
+    with pytest.raises(ValueError, match="obs/a"):
+        encode_response({"ok": True, "obs": {"a": np.array([0.0, np.nan])}})
 
 
 def test_eof_exits_zero_and_close_op_exits_zero():
@@ -105,10 +175,10 @@ def test_a_traced_worker_writes_the_requests_it_served(tmp_path):
     assert client.close() == 0
     (path,) = tmp_path.glob(f"trace-{client.proc.pid}.json")
     trace = json.loads(path.read_text())
-    assert [e["op"] for e in trace] == ["make", "reset", "step"]
-    assert trace[1]["seed"] == 5 and trace[2]["action"] == action
+    assert [e["op"] for e in trace] == ["ping", "make", "reset", "step"]  # ping: the declaration
+    assert trace[2]["seed"] == 5 and trace[3]["action"] == action
     assert all(e["s"] >= 0 for e in trace)
-    assert trace[0]["s"] > trace[2]["s"]  # building the env outlasts one step
+    assert trace[1]["s"] > trace[3]["s"]  # building the env outlasts one step
 
 
 def test_truncated_frame_exits_two():

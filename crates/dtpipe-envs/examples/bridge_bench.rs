@@ -37,7 +37,7 @@ fn main() -> Result<()> {
     let start = Instant::now();
     for _ in 0..steps {
         let reply = w.call("step", request.clone())?;
-        op_us += reply["op_us"].as_f64().unwrap_or(f64::NAN);
+        op_us += reply.fields["op_us"].as_f64().unwrap_or(f64::NAN);
     }
     let step_us = start.elapsed().as_secs_f64() * 1e6 / steps as f64;
     let op_us = op_us / steps as f64;

@@ -1,7 +1,8 @@
 //! The bridge between dtpipe and the robosuite simulator, which only exists in Python.
 //!
 //! Rust owns the loop; each Python worker process (`python -m dtpipe_sim.worker`, protocol in
-//! `schemas/env-protocol.md`) holds one env and answers framed JSON requests on stdin/stdout.
+//! `schemas/env-protocol.md`) holds one env and answers framed JSON requests on stdin/stdout (replies carry their float
+//! arrays as raw float64 after the JSON).
 //! This crate:
 //!
 //! - finds the project's Python ([`find_python`]),
@@ -30,6 +31,6 @@ pub use json::robomimic_json;
 pub use pool::{Attempt, PoolConfig, PoolStats, WorkerPool};
 pub use python::{SETUP_HINT, find_python};
 pub use worker::{
-    EnvSetup, Info, MakeReply, ObjectEntry, Obs, ResetReply, ResetTo, StepReply, Worker,
-    WorkerConfig, WorkerError,
+    EnvSetup, Info, MakeReply, ObjectEntry, ObservedStep, Obs, PROTOCOL_VERSION, ResetReply,
+    ResetTo, Response, StepReply, Worker, WorkerConfig, WorkerError,
 };

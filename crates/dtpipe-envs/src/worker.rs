@@ -18,6 +18,13 @@ use crate::python::SETUP_HINT;
 /// Observations: robomimic key → flat values.
 pub type Obs = BTreeMap<String, Vec<f64>>;
 
+/// The env worker protocol this client speaks (`schemas/env-protocol.md`), declared in its
+/// first `ping`.
+pub const PROTOCOL_VERSION: u64 = 2;
+
+/// What an evaluation's `step` asks for: no state, no gripper ramp (collection's fields).
+const OBSERVED_STEP_FIELDS: [&str; 4] = ["obs", "reward", "success", "done"];
+
 /// Lines of a worker's stderr kept for error reports.
 const STDERR_TAIL_LINES: usize = 40;
 /// Bytes kept per stderr line.
@@ -113,14 +120,15 @@ pub struct MakeReply {
     pub state_dim: usize,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone)]
 pub struct ResetReply {
     pub obs: Obs,
     pub state: Vec<f64>,
     pub model_xml: String,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+/// A full `step` reply: what collection records.
+#[derive(Debug, Clone)]
 pub struct StepReply {
     pub obs: Obs,
     pub reward: f64,
@@ -128,6 +136,110 @@ pub struct StepReply {
     pub done: bool,
     pub state: Vec<f64>,
     pub gripper_action: Vec<f64>,
+}
+
+/// A `step` reply without the state and the gripper ramp: what a policy needs
+/// ([`Worker::step_observed`]). Its fields equal a full reply's for the same step.
+#[derive(Debug, Clone)]
+pub struct ObservedStep {
+    pub obs: Obs,
+    pub reward: f64,
+    pub success: bool,
+    pub done: bool,
+}
+
+/// A successful response: its JSON fields, and the float arrays its binary section carried
+/// (named as the JSON's `f64` list names them: `state`, `obs/<key>`, ...).
+#[derive(Debug)]
+pub struct Response {
+    pub fields: Value,
+    pub arrays: Vec<(String, Vec<f64>)>,
+}
+
+impl Response {
+    /// Splits a payload into its JSON and its binary section, and decodes the arrays.
+    fn decode(bytes: &[u8]) -> Result<Self, String> {
+        // JSON text never holds a NUL byte: the first one ends it.
+        let (text, binary) = match bytes.iter().position(|&b| b == 0) {
+            Some(end) => (&bytes[..end], Some(&bytes[end + 1..])),
+            None => (bytes, None),
+        };
+        let mut fields: Value = serde_json::from_slice(text).map_err(|e| {
+            let shown = String::from_utf8_lossy(&text[..text.len().min(80)]).into_owned();
+            format!("not a JSON frame ({e}): {shown:?}")
+        })?;
+        let layout = fields.as_object_mut().and_then(|o| o.remove("f64"));
+        let arrays = match (layout, binary) {
+            (None, None) => Vec::new(),
+            (None, Some(_)) => return Err("a binary section without an 'f64' layout".into()),
+            (Some(_), None) => return Err("an 'f64' layout without a binary section".into()),
+            (Some(layout), Some(binary)) => decode_arrays(&layout, binary)?,
+        };
+        Ok(Self { fields, arrays })
+    }
+
+    /// Removes and returns the array named `name`.
+    pub fn take_array(&mut self, name: &str) -> Option<Vec<f64>> {
+        let at = self.arrays.iter().position(|(n, _)| n == name)?;
+        Some(self.arrays.swap_remove(at).1)
+    }
+
+    /// Removes and returns every `obs/<key>` array as the obs map (None when there is none).
+    pub fn take_obs(&mut self) -> Option<Obs> {
+        let mut obs = Obs::new();
+        self.arrays.retain_mut(|(name, values)| match name.strip_prefix("obs/") {
+            Some(key) => {
+                obs.insert(key.to_owned(), std::mem::take(values));
+                false
+            }
+            None => true,
+        });
+        (!obs.is_empty()).then_some(obs)
+    }
+}
+
+/// The binary section: `layout` is `[[name, count], ...]`, the values little-endian f64 in
+/// that order, and nothing after them.
+fn decode_arrays(layout: &Value, binary: &[u8]) -> Result<Vec<(String, Vec<f64>)>, String> {
+    let entries = layout
+        .as_array()
+        .ok_or("'f64' is not a list of [name, count] pairs")?;
+    let mut values = binary.chunks_exact(8);
+    if !values.remainder().is_empty() {
+        return Err(format!(
+            "a binary section of {} bytes, not whole float64 values",
+            binary.len()
+        ));
+    }
+    let available = values.len();
+    let mut arrays = Vec::with_capacity(entries.len());
+    for entry in entries {
+        let (name, count) = match entry.as_array().map(Vec::as_slice) {
+            Some([name, count]) => (name.as_str(), count.as_u64()),
+            _ => (None, None),
+        };
+        let (Some(name), Some(count)) = (name, count) else {
+            return Err(format!("'f64' entry {entry} is not a [name, count] pair"));
+        };
+        let taken: Vec<f64> = values
+            .by_ref()
+            .take(count as usize)
+            .map(|b| f64::from_le_bytes(b.try_into().expect("chunks of 8")))
+            .collect();
+        if taken.len() as u64 != count {
+            return Err(format!(
+                "'f64' lists more values than the binary section's {available}"
+            ));
+        }
+        arrays.push((name.to_owned(), taken));
+    }
+    if values.len() != 0 {
+        return Err(format!(
+            "the binary section holds {available} values, 'f64' lists {}",
+            available - values.len()
+        ));
+    }
+    Ok(arrays)
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -276,8 +388,9 @@ impl Worker {
             startup_timeout: config.startup_timeout,
             broken: None,
         };
-        let protocol = worker
-            .call_with("ping", json!({"op": "ping"}), worker.startup_timeout)
+        let ping = json!({"op": "ping", "protocol": PROTOCOL_VERSION});
+        let reply = worker
+            .call_with("ping", ping, worker.startup_timeout)
             .map_err(|e| {
                 anyhow::anyhow!(
                     "the env worker ({} -m dtpipe_sim.worker) did not start: {e}\n\
@@ -285,10 +398,15 @@ impl Worker {
                     config.python.display()
                 )
             })?;
-        if protocol.get("protocol").and_then(Value::as_u64) != Some(1) {
+        let spoken = reply.fields.get("protocol").and_then(Value::as_u64);
+        if spoken != Some(PROTOCOL_VERSION) {
+            // A protocol-1 worker ignores the declaration and answers with its own version.
             anyhow::bail!(
-                "the env worker speaks protocol {:?}; this dtpipe speaks 1",
-                protocol.get("protocol")
+                "the env worker ({} -m dtpipe_sim.worker) speaks env protocol {}; this dtpipe \
+                 speaks {PROTOCOL_VERSION}: the venv's dtpipe_sim comes from another dtpipe \
+                 version. {SETUP_HINT}",
+                config.python.display(),
+                spoken.map_or_else(|| "(none given)".to_owned(), |v| v.to_string()),
             );
         }
         Ok(worker)
@@ -338,8 +456,8 @@ impl Worker {
         self.timeout = timeout;
     }
 
-    /// Sends one request and returns the response's fields (`ok: true`), or the error.
-    pub fn call(&mut self, op: &str, request: Value) -> Result<Value, WorkerError> {
+    /// Sends one request and returns the response (`ok: true`), or the error.
+    pub fn call(&mut self, op: &str, request: Value) -> Result<Response, WorkerError> {
         self.call_with(op, request, self.timeout)
     }
 
@@ -387,24 +505,22 @@ impl Worker {
         op: &str,
         request: Value,
         timeout: Duration,
-    ) -> Result<Value, WorkerError> {
+    ) -> Result<Response, WorkerError> {
         let bytes = self.call_raw(op, &request, timeout)?;
         self.parse_response(op, &bytes)
     }
 
-    fn parse_response(&mut self, op: &str, bytes: &[u8]) -> Result<Value, WorkerError> {
-        let value: Value = match serde_json::from_slice(bytes) {
-            Ok(v) => v,
-            Err(e) => {
-                let shown = String::from_utf8_lossy(&bytes[..bytes.len().min(80)]).into_owned();
-                return Err(self.garbage(op, format!("not a JSON frame ({e}): {shown:?}")));
-            }
+    fn parse_response(&mut self, op: &str, bytes: &[u8]) -> Result<Response, WorkerError> {
+        let response = match Response::decode(bytes) {
+            Ok(r) => r,
+            Err(detail) => return Err(self.garbage(op, detail)),
         };
-        match value.get("ok").and_then(Value::as_bool) {
-            Some(true) => Ok(value),
+        match response.fields.get("ok").and_then(Value::as_bool) {
+            Some(true) => Ok(response),
             Some(false) => Err(WorkerError::Remote {
                 op: op.into(),
-                message: value
+                message: response
+                    .fields
                     .get("error")
                     .and_then(Value::as_str)
                     .unwrap_or("(no message)")
@@ -417,6 +533,39 @@ impl Worker {
     fn typed<T: DeserializeOwned>(&mut self, op: &str, value: Value) -> Result<T, WorkerError> {
         serde_json::from_value(value)
             .map_err(|e| self.garbage(op, format!("malformed response: {e}")))
+    }
+
+    /// A JSON field of a response, typed.
+    fn field<T: DeserializeOwned>(
+        &mut self,
+        op: &str,
+        response: &mut Response,
+        name: &str,
+    ) -> Result<T, WorkerError> {
+        match response.fields.get_mut(name).map(Value::take) {
+            Some(value) => serde_json::from_value(value).map_err(|e| {
+                self.garbage(op, format!("malformed response: '{name}': {e}"))
+            }),
+            None => Err(self.garbage(op, format!("malformed response: no '{name}'"))),
+        }
+    }
+
+    /// A float array of a response's binary section.
+    fn array(
+        &mut self,
+        op: &str,
+        response: &mut Response,
+        name: &str,
+    ) -> Result<Vec<f64>, WorkerError> {
+        response
+            .take_array(name)
+            .ok_or_else(|| self.garbage(op, format!("malformed response: no array '{name}'")))
+    }
+
+    fn obs(&mut self, op: &str, response: &mut Response) -> Result<Obs, WorkerError> {
+        response
+            .take_obs()
+            .ok_or_else(|| self.garbage(op, "malformed response: no 'obs/' arrays".into()))
     }
 
     fn garbage(&mut self, op: &str, detail: String) -> WorkerError {
@@ -463,8 +612,8 @@ impl Worker {
     // ----- typed ops -----------------------------------------------------------------------
 
     pub fn ping(&mut self) -> Result<u64, WorkerError> {
-        let v = self.call("ping", json!({"op": "ping"}))?;
-        Ok(v.get("protocol").and_then(Value::as_u64).unwrap_or(0))
+        let r = self.call("ping", json!({"op": "ping", "protocol": PROTOCOL_VERSION}))?;
+        Ok(r.fields.get("protocol").and_then(Value::as_u64).unwrap_or(0))
     }
 
     /// Builds the env (`make`), with the startup timeout.
@@ -473,38 +622,46 @@ impl Worker {
             EnvSetup::Task(task) => json!({"op": "make", "task": task}),
             EnvSetup::EnvArgs(args) => json!({"op": "make", "env_args": args}),
         };
-        let bytes = self.call_raw("make", &request, self.startup_timeout)?;
-        self.parse_response("make", &bytes)?;
-        #[derive(Deserialize)]
-        struct Reply {
-            env_args: serde_json::Value,
-            action_dim: usize,
-            obs_keys: BTreeMap<String, usize>,
-            state_dim: usize,
-        }
-        let r: Reply = serde_json::from_slice(&bytes)
-            .map_err(|e| self.garbage("make", format!("malformed response: {e}")))?;
+        let mut r = self.call_with("make", request, self.startup_timeout)?;
         Ok(MakeReply {
-            env_args: r.env_args,
-            action_dim: r.action_dim,
-            obs_keys: r.obs_keys,
-            state_dim: r.state_dim,
+            env_args: self.field("make", &mut r, "env_args")?,
+            action_dim: self.field("make", &mut r, "action_dim")?,
+            obs_keys: self.field("make", &mut r, "obs_keys")?,
+            state_dim: self.field("make", &mut r, "state_dim")?,
         })
     }
 
     pub fn reset(&mut self, seed: u64) -> Result<ResetReply, WorkerError> {
-        let v = self.call("reset", json!({"op": "reset", "seed": seed}))?;
-        self.typed("reset", v)
+        let r = self.call("reset", json!({"op": "reset", "seed": seed}))?;
+        self.reset_reply(r)
     }
 
     /// [`reset`](Self::reset), then go on in a sim compiled from the reply's `model_xml`, as a
     /// replay of it builds (the protocol's `rebuild`): what follows replays exactly.
     pub fn reset_rebuilt(&mut self, seed: u64) -> Result<ResetReply, WorkerError> {
-        let v = self.call(
+        let r = self.call(
             "reset",
             json!({"op": "reset", "seed": seed, "rebuild": true}),
         )?;
-        self.typed("reset", v)
+        self.reset_reply(r)
+    }
+
+    /// [`reset`](Self::reset) whose reply carries only the obs (no state, no ~45 KB model XML):
+    /// what an evaluation needs.
+    pub fn reset_observed(&mut self, seed: u64) -> Result<Obs, WorkerError> {
+        let mut r = self.call(
+            "reset",
+            json!({"op": "reset", "seed": seed, "reply": ["obs"]}),
+        )?;
+        self.obs("reset", &mut r)
+    }
+
+    fn reset_reply(&mut self, mut r: Response) -> Result<ResetReply, WorkerError> {
+        Ok(ResetReply {
+            obs: self.obs("reset", &mut r)?,
+            state: self.array("reset", &mut r, "state")?,
+            model_xml: self.field("reset", &mut r, "model_xml")?,
+        })
     }
 
     /// Restores a state (see the protocol's `reset_to`); returns the obs there.
@@ -519,64 +676,65 @@ impl Worker {
         if let Some(g) = request.gripper_action {
             r["gripper_action"] = json!(g);
         }
-        let v = self.call("reset_to", r)?;
-        #[derive(Deserialize)]
-        struct Reply {
-            obs: Obs,
-        }
-        Ok(self.typed::<Reply>("reset_to", v)?.obs)
+        let mut r = self.call("reset_to", r)?;
+        self.obs("reset_to", &mut r)
     }
 
+    /// One step, with the full reply collection records (state, gripper ramp).
     pub fn step(&mut self, action: &[f64]) -> Result<StepReply, WorkerError> {
-        let v = self.call("step", json!({"op": "step", "action": action}))?;
-        self.typed("step", v)
+        let mut r = self.call("step", json!({"op": "step", "action": action}))?;
+        Ok(StepReply {
+            obs: self.obs("step", &mut r)?,
+            reward: self.field("step", &mut r, "reward")?,
+            success: self.field("step", &mut r, "success")?,
+            done: self.field("step", &mut r, "done")?,
+            state: self.array("step", &mut r, "state")?,
+            gripper_action: self.array("step", &mut r, "gripper_action")?,
+        })
+    }
+
+    /// One step whose reply carries only what a policy needs: obs, reward, success, done.
+    pub fn step_observed(&mut self, action: &[f64]) -> Result<ObservedStep, WorkerError> {
+        let request = json!({"op": "step", "action": action, "reply": OBSERVED_STEP_FIELDS});
+        let mut r = self.call("step", request)?;
+        Ok(ObservedStep {
+            obs: self.obs("step", &mut r)?,
+            reward: self.field("step", &mut r, "reward")?,
+            success: self.field("step", &mut r, "success")?,
+            done: self.field("step", &mut r, "done")?,
+        })
     }
 
     pub fn get_state(&mut self) -> Result<Vec<f64>, WorkerError> {
-        let v = self.call("get_state", json!({"op": "get_state"}))?;
-        #[derive(Deserialize)]
-        struct Reply {
-            state: Vec<f64>,
-        }
-        Ok(self.typed::<Reply>("get_state", v)?.state)
+        let mut r = self.call("get_state", json!({"op": "get_state"}))?;
+        self.array("get_state", &mut r, "state")
     }
 
     pub fn model_xml(&mut self) -> Result<String, WorkerError> {
-        let v = self.call("model_xml", json!({"op": "model_xml"}))?;
-        #[derive(Deserialize)]
-        struct Reply {
-            model_xml: String,
-        }
-        Ok(self.typed::<Reply>("model_xml", v)?.model_xml)
+        let mut r = self.call("model_xml", json!({"op": "model_xml"}))?;
+        self.field("model_xml", &mut r, "model_xml")
     }
 
     /// The env's `env_args`, exactly as the worker sent them.
     pub fn env_args(&mut self) -> Result<serde_json::Value, WorkerError> {
-        let bytes = self.call_raw("env_args", &json!({"op": "env_args"}), self.timeout)?;
-        self.parse_response("env_args", &bytes)?;
-        #[derive(Deserialize)]
-        struct Reply {
-            env_args: serde_json::Value,
-        }
-        serde_json::from_slice::<Reply>(&bytes)
-            .map(|r| r.env_args)
-            .map_err(|e| self.garbage("env_args", format!("malformed response: {e}")))
+        let mut r = self.call("env_args", json!({"op": "env_args"}))?;
+        self.field("env_args", &mut r, "env_args")
     }
 
     pub fn info(&mut self) -> Result<Info, WorkerError> {
-        let v = self.call("info", json!({"op": "info"}))?;
-        self.typed("info", v)
+        let r = self.call("info", json!({"op": "info"}))?;
+        self.typed("info", r.fields)
     }
 
     /// Test-only fault injection: the worker exits at once (code 3) without answering.
     #[cfg(feature = "fault-injection")]
-    pub fn crash(&mut self) -> Result<Value, WorkerError> {
+    pub fn crash(&mut self) -> Result<Response, WorkerError> {
         self.call("crash", json!({"op": "crash"}))
     }
 
     /// Test-only fault injection: the worker never answers.
     #[cfg(feature = "fault-injection")]
-    pub fn hang(&mut self) -> Result<Value, WorkerError> {
+    pub fn hang(&mut self) -> Result<Response, WorkerError> {
         self.call("hang", json!({"op": "hang"}))
     }
 
@@ -626,5 +784,71 @@ fn describe_status(status: ExitStatus) -> String {
     match status.code() {
         Some(code) => format!("exit code {code}"),
         None => status.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn payload(json: &str, values: &[f64]) -> Vec<u8> {
+        let mut bytes = json.as_bytes().to_vec();
+        bytes.push(0);
+        for v in values {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+        bytes
+    }
+
+    #[test]
+    fn a_binary_section_decodes_into_named_arrays_bit_for_bit() {
+        let values = [0.1, -0.0, f64::MIN_POSITIVE, 1e300, 2.5, 3.0];
+        let bytes = payload(
+            r#"{"ok":true,"reward":1.0,"f64":[["obs/object",2],["state",3],["obs/robot0_eef_pos",1]]}"#,
+            &values,
+        );
+        let mut r = Response::decode(&bytes).unwrap();
+        assert_eq!(r.fields, json!({"ok": true, "reward": 1.0}));
+        let state = r.take_array("state").unwrap();
+        assert_eq!(
+            state.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            values[2..5].iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
+        let obs = r.take_obs().unwrap();
+        assert_eq!(obs["object"][1].to_bits(), (-0.0f64).to_bits());
+        assert_eq!(obs["object"][0], 0.1);
+        assert_eq!(obs["robot0_eef_pos"], vec![3.0]);
+        assert!(r.arrays.is_empty() && r.take_obs().is_none() && r.take_array("state").is_none());
+        // A plain JSON response has no arrays.
+        let r = Response::decode(br#"{"ok":true,"protocol":2}"#).unwrap();
+        assert!(r.arrays.is_empty());
+    }
+
+    #[test]
+    fn a_binary_section_that_does_not_match_its_layout_is_garbage() {
+        let cases: [(Vec<u8>, &str); 6] = [
+            (payload(r#"{"ok":true,"f64":[["state",3]]}"#, &[1.0, 2.0]), "more values"),
+            (payload(r#"{"ok":true,"f64":[["state",1]]}"#, &[1.0, 2.0]), "holds 2 values"),
+            (payload(r#"{"ok":true}"#, &[1.0]), "without an 'f64' layout"),
+            (br#"{"ok":true,"f64":[["state",0]]}"#.to_vec(), "without a binary section"),
+            (payload(r#"{"ok":true,"f64":[["state"]]}"#, &[1.0]), "not a [name, count] pair"),
+            (
+                {
+                    let mut b = payload(r#"{"ok":true,"f64":[["state",1]]}"#, &[1.0]);
+                    b.push(7);
+                    b
+                },
+                "not whole float64 values",
+            ),
+        ];
+        for (bytes, message) in cases {
+            let err = Response::decode(&bytes).unwrap_err();
+            assert!(err.contains(message), "{err:?} lacks {message:?}");
+        }
+        assert!(
+            Response::decode(b"not json")
+                .unwrap_err()
+                .contains("not a JSON frame")
+        );
     }
 }

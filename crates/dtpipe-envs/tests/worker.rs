@@ -31,7 +31,7 @@ fn config(timeout: Duration) -> WorkerConfig {
 #[test]
 fn protocol_round_trip_and_a_scripted_lift_episode() {
     let mut w = Worker::spawn(&config(Duration::from_secs(60))).unwrap();
-    assert_eq!(w.ping().unwrap(), 1);
+    assert_eq!(w.ping().unwrap(), 2);
     // An op needing an env before make is an error answer, not a fault.
     let err = w.get_state().unwrap_err();
     assert!(
@@ -85,6 +85,16 @@ fn protocol_round_trip_and_a_scripted_lift_episode() {
         .map(|(x, y)| (x - y).abs())
         .fold(0.0, f64::max);
     assert!(diff < 1e-6, "replayed step differs by {diff}");
+    // The evaluation's lean replies: the same obs as the full ones, bit for bit.
+    let obs = w.reset_observed(7).unwrap();
+    assert_eq!(obs, a.obs);
+    let observed = w.step_observed(&[0.1, 0.0, -0.1, 0.0, 0.0, 0.0, 1.0]).unwrap();
+    assert_eq!(w.get_state().unwrap(), step.state);
+    assert_eq!(observed.obs, step.obs);
+    assert_eq!(
+        (observed.reward, observed.success, observed.done),
+        (step.reward, step.success, step.done)
+    );
     // A bad request is answered and the worker keeps serving.
     let err = w.step(&[0.0; 3]).unwrap_err();
     assert!(matches!(err, WorkerError::Remote { .. }), "{err}");
@@ -245,4 +255,28 @@ fn a_garbage_writing_worker_is_reported_with_its_stderr() {
         .err()
         .unwrap();
     assert!(format!("{err:#}").contains("scripts/setup.sh"));
+}
+
+#[test]
+fn a_worker_of_another_protocol_version_is_refused_with_what_to_do() {
+    let dir = tempfile::tempdir().unwrap();
+    // Answers the first ping as a protocol-1 worker does.
+    let script = dir.path().join("old-worker");
+    std::fs::write(
+        &script,
+        "#!/bin/sh\nprintf '\\030\\000\\000\\000{\"ok\":true,\"protocol\":1}'\nsleep 30\n",
+    )
+    .unwrap();
+    std::process::Command::new("chmod")
+        .arg("+x")
+        .arg(&script)
+        .status()
+        .unwrap();
+    let err = Worker::spawn(&WorkerConfig::new(script)).err().unwrap();
+    let text = format!("{err:#}");
+    assert!(
+        text.contains("speaks env protocol 1; this dtpipe speaks 2"),
+        "{text}"
+    );
+    assert!(text.contains("scripts/setup.sh"), "{text}");
 }

@@ -15,7 +15,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
-use dtpipe_envs::{EnvSetup, Info, MakeReply, Obs, StepReply, Worker, WorkerConfig};
+use dtpipe_envs::{EnvSetup, Info, MakeReply, ObservedStep, Obs, Worker, WorkerConfig};
 
 /// A fault to inject, for tests of the recovery path: before step `step` (0-based) of job
 /// `job`'s first run, the worker is told to crash or hang.
@@ -78,7 +78,8 @@ pub enum Event {
         obs: Obs,
         info: Box<Info>,
     },
-    Step(StepReply),
+    /// A step's reply, without the state and gripper ramp an evaluation does not use.
+    Step(ObservedStep),
 }
 
 pub struct Reply {
@@ -311,7 +312,7 @@ impl SlotThread {
                 Request::Step { step, action, .. } => match self.inject(w, job, step) {
                     Some(e) => Err(e),
                     None => w
-                        .step(&action)
+                        .step_observed(&action)
                         .map(Event::Step)
                         .map_err(anyhow::Error::from),
                 },
@@ -359,10 +360,10 @@ impl SlotThread {
 }
 
 fn reset(worker: &mut Worker, seed: u64) -> Result<Event> {
-    let reply = worker.reset(seed)?;
+    let obs = worker.reset_observed(seed)?;
     let info = worker.info()?;
     Ok(Event::Reset {
-        obs: reply.obs,
+        obs,
         info: Box::new(info),
     })
 }
