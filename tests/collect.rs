@@ -466,8 +466,21 @@ fn evaluation_steps_observe_what_collect_recorded() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("lift_ph.hdf5");
     dtpipe_ok(&[
-        "collect", "--task", "lift", "--tier", "ph", "--episodes", "1", "--horizon", "100",
-        "--workers", "1", "--seed", "9", "--output", s(&out),
+        "collect",
+        "--task",
+        "lift",
+        "--tier",
+        "ph",
+        "--episodes",
+        "1",
+        "--horizon",
+        "100",
+        "--workers",
+        "1",
+        "--seed",
+        "9",
+        "--output",
+        s(&out),
     ]);
     let file = RobomimicFile::open(&out).unwrap();
     let rec = file.read_record("demo_0").unwrap();

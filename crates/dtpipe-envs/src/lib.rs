@@ -31,6 +31,6 @@ pub use json::robomimic_json;
 pub use pool::{Attempt, PoolConfig, PoolStats, WorkerPool};
 pub use python::{SETUP_HINT, find_python};
 pub use worker::{
-    EnvSetup, Info, MakeReply, ObjectEntry, ObservedStep, Obs, PROTOCOL_VERSION, ResetReply,
+    EnvSetup, Info, MakeReply, ObjectEntry, Obs, ObservedStep, PROTOCOL_VERSION, ResetReply,
     ResetTo, Response, StepReply, Worker, WorkerConfig, WorkerError,
 };

@@ -187,13 +187,14 @@ impl Response {
     /// Removes and returns every `obs/<key>` array as the obs map (None when there is none).
     pub fn take_obs(&mut self) -> Option<Obs> {
         let mut obs = Obs::new();
-        self.arrays.retain_mut(|(name, values)| match name.strip_prefix("obs/") {
-            Some(key) => {
-                obs.insert(key.to_owned(), std::mem::take(values));
-                false
-            }
-            None => true,
-        });
+        self.arrays
+            .retain_mut(|(name, values)| match name.strip_prefix("obs/") {
+                Some(key) => {
+                    obs.insert(key.to_owned(), std::mem::take(values));
+                    false
+                }
+                None => true,
+            });
         (!obs.is_empty()).then_some(obs)
     }
 }
@@ -543,9 +544,8 @@ impl Worker {
         name: &str,
     ) -> Result<T, WorkerError> {
         match response.fields.get_mut(name).map(Value::take) {
-            Some(value) => serde_json::from_value(value).map_err(|e| {
-                self.garbage(op, format!("malformed response: '{name}': {e}"))
-            }),
+            Some(value) => serde_json::from_value(value)
+                .map_err(|e| self.garbage(op, format!("malformed response: '{name}': {e}"))),
             None => Err(self.garbage(op, format!("malformed response: no '{name}'"))),
         }
     }
@@ -613,7 +613,10 @@ impl Worker {
 
     pub fn ping(&mut self) -> Result<u64, WorkerError> {
         let r = self.call("ping", json!({"op": "ping", "protocol": PROTOCOL_VERSION}))?;
-        Ok(r.fields.get("protocol").and_then(Value::as_u64).unwrap_or(0))
+        Ok(r.fields
+            .get("protocol")
+            .and_then(Value::as_u64)
+            .unwrap_or(0))
     }
 
     /// Builds the env (`make`), with the startup timeout.
@@ -827,11 +830,23 @@ mod tests {
     #[test]
     fn a_binary_section_that_does_not_match_its_layout_is_garbage() {
         let cases: [(Vec<u8>, &str); 6] = [
-            (payload(r#"{"ok":true,"f64":[["state",3]]}"#, &[1.0, 2.0]), "more values"),
-            (payload(r#"{"ok":true,"f64":[["state",1]]}"#, &[1.0, 2.0]), "holds 2 values"),
+            (
+                payload(r#"{"ok":true,"f64":[["state",3]]}"#, &[1.0, 2.0]),
+                "more values",
+            ),
+            (
+                payload(r#"{"ok":true,"f64":[["state",1]]}"#, &[1.0, 2.0]),
+                "holds 2 values",
+            ),
             (payload(r#"{"ok":true}"#, &[1.0]), "without an 'f64' layout"),
-            (br#"{"ok":true,"f64":[["state",0]]}"#.to_vec(), "without a binary section"),
-            (payload(r#"{"ok":true,"f64":[["state"]]}"#, &[1.0]), "not a [name, count] pair"),
+            (
+                br#"{"ok":true,"f64":[["state",0]]}"#.to_vec(),
+                "without a binary section",
+            ),
+            (
+                payload(r#"{"ok":true,"f64":[["state"]]}"#, &[1.0]),
+                "not a [name, count] pair",
+            ),
             (
                 {
                     let mut b = payload(r#"{"ok":true,"f64":[["state",1]]}"#, &[1.0]);

@@ -88,7 +88,9 @@ fn protocol_round_trip_and_a_scripted_lift_episode() {
     // The evaluation's lean replies: the same obs as the full ones, bit for bit.
     let obs = w.reset_observed(7).unwrap();
     assert_eq!(obs, a.obs);
-    let observed = w.step_observed(&[0.1, 0.0, -0.1, 0.0, 0.0, 0.0, 1.0]).unwrap();
+    let observed = w
+        .step_observed(&[0.1, 0.0, -0.1, 0.0, 0.0, 0.0, 1.0])
+        .unwrap();
     assert_eq!(w.get_state().unwrap(), step.state);
     assert_eq!(observed.obs, step.obs);
     assert_eq!(

@@ -15,7 +15,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
-use dtpipe_envs::{EnvSetup, Info, MakeReply, ObservedStep, Obs, Worker, WorkerConfig};
+use dtpipe_envs::{EnvSetup, Info, MakeReply, Obs, ObservedStep, Worker, WorkerConfig};
 
 /// A fault to inject, for tests of the recovery path: before step `step` (0-based) of job
 /// `job`'s first run, the worker is told to crash or hang.
@@ -74,10 +74,7 @@ enum Request {
 /// What a slot's request produced.
 pub enum Event {
     /// A fresh episode's first observation, and the task facts a scripted controller needs.
-    Reset {
-        obs: Obs,
-        info: Box<Info>,
-    },
+    Reset { obs: Obs, info: Box<Info> },
     /// A step's reply, without the state and gripper ramp an evaluation does not use.
     Step(ObservedStep),
 }
