@@ -15,7 +15,7 @@ repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$repo"
 work=${1:-out/ab-env-protocol}
 : "${OLD_BIN:?OLD_BIN=path to the older dtpipe binary}"
-: "${OLD_PYTHON:?OLD_PYTHON=the older checkout's python/ folder}"
+: "${OLD_PYTHON:?OLD_PYTHON=the python/ folder of the older checkout}"
 new_bin=${NEW_BIN:-target/debug/dtpipe}
 episodes=${EPISODES:-16}
 horizon=${HORIZON:-100}
@@ -29,15 +29,8 @@ mkdir -p "$work"
 export DTPIPE_LOG=warn
 load=$(cut -d' ' -f1-3 /proc/loadavg)
 
-if [ ! -f "$policy" ]; then
-  "$new_bin" collect --task "$task" --tier ph --episodes 4 --output "$work/ph.hdf5" --overwrite >&2
-  "$new_bin" collect --task "$task" --tier mg --episodes 4 --output "$work/mg.hdf5" --overwrite >&2
-  "$new_bin" preprocess --input ph="$work/ph.hdf5" --input mg="$work/mg.hdf5" \
-    --output "$work/data-k$k" --context "$k" --overwrite >&2
-  "$new_bin" train --data "$work/data-k$k" --out "$work/run-k$k" --preset small --context "$k" \
-    --steps 2 --batch 16 --warmup-steps 1 --eval-every 2 --overwrite >&2
-  "$new_bin" export-onnx --run "$work/run-k$k" --output "$policy" >&2
-fi
+source scripts/lib/bench_policy.sh
+make_bench_policy "$new_bin" "$work" "$task" "$k" "$policy"
 
 run() { # side workers round
   local side=$1 w=$2 round=$3 report="$work/eval-$1-w$2-r$3.json"

@@ -33,15 +33,8 @@ else
 fi
 py=.venv/bin/python
 
-if [ ! -f "$policy" ]; then
-  "$dtpipe" collect --task "$task" --tier ph --episodes 4 --output "$work/ph.hdf5" --overwrite >&2
-  "$dtpipe" collect --task "$task" --tier mg --episodes 4 --output "$work/mg.hdf5" --overwrite >&2
-  "$dtpipe" preprocess --input ph="$work/ph.hdf5" --input mg="$work/mg.hdf5" \
-    --output "$work/data-k$k" --context "$k" --overwrite >&2
-  "$dtpipe" train --data "$work/data-k$k" --out "$work/run-k$k" --preset small --context "$k" \
-    --steps 2 --batch 16 --warmup-steps 1 --eval-every 2 --overwrite >&2
-  "$dtpipe" export-onnx --run "$work/run-k$k" --output "$policy" >&2
-fi
+source scripts/lib/bench_policy.sh
+make_bench_policy "$dtpipe" "$work" "$task" "$k" "$policy"
 
 steps=$((episodes * horizon))
 echo "| workers | batching | round | env steps | wall s | env steps/s | policy ms/step | policy share | retries |"

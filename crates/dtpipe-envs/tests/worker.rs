@@ -210,6 +210,18 @@ fn crashed_killed_and_hung_workers_are_restarted_and_their_episodes_rerun() {
     pool.close();
 }
 
+/// A shell script standing in for the worker's Python: runs `body`, then idles.
+fn fake_worker(dir: &std::path::Path, name: &str, body: &str) -> PathBuf {
+    let script = dir.join(name);
+    std::fs::write(&script, format!("#!/bin/sh\n{body}\nsleep 30\n")).unwrap();
+    std::process::Command::new("chmod")
+        .arg("+x")
+        .arg(&script)
+        .status()
+        .unwrap();
+    script
+}
+
 #[test]
 fn a_garbage_writing_worker_is_reported_with_its_stderr() {
     let dir = tempfile::tempdir().unwrap();
@@ -219,17 +231,11 @@ fn a_garbage_writing_worker_is_reported_with_its_stderr() {
         // A well-framed payload that is not JSON.
         ("framed", r"printf '\005\000\000\000hello'"),
     ] {
-        let script = dir.path().join(name);
-        std::fs::write(
-            &script,
-            format!("#!/bin/sh\necho 'junk worker starting' >&2\n{body}\nsleep 30\n"),
-        )
-        .unwrap();
-        std::process::Command::new("chmod")
-            .arg("+x")
-            .arg(&script)
-            .status()
-            .unwrap();
+        let script = fake_worker(
+            dir.path(),
+            name,
+            &format!("echo 'junk worker starting' >&2\n{body}"),
+        );
         let start = Instant::now();
         let err = Worker::spawn(&WorkerConfig::new(script.clone()))
             .err()
@@ -263,17 +269,11 @@ fn a_garbage_writing_worker_is_reported_with_its_stderr() {
 fn a_worker_of_another_protocol_version_is_refused_with_what_to_do() {
     let dir = tempfile::tempdir().unwrap();
     // Answers the first ping as a protocol-1 worker does.
-    let script = dir.path().join("old-worker");
-    std::fs::write(
-        &script,
-        "#!/bin/sh\nprintf '\\030\\000\\000\\000{\"ok\":true,\"protocol\":1}'\nsleep 30\n",
-    )
-    .unwrap();
-    std::process::Command::new("chmod")
-        .arg("+x")
-        .arg(&script)
-        .status()
-        .unwrap();
+    let script = fake_worker(
+        dir.path(),
+        "old-worker",
+        r#"printf '\030\000\000\000{"ok":true,"protocol":1}'"#,
+    );
     let err = Worker::spawn(&WorkerConfig::new(script)).err().unwrap();
     let text = format!("{err:#}");
     assert!(
