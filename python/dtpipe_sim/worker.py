@@ -446,7 +446,8 @@ class SimWorker:
         fields = _reply_fields(req, RESET_FIELDS, "reset")
         self._seed(seed)
         env.reset()
-        xml = env.sim.model.get_xml()
+        # Printing the model (~45 KB) costs a few ms: only for a rebuild or a reply that asks.
+        xml = env.sim.model.get_xml() if rebuild or "model_xml" in fields else None
         if rebuild:
             # The saved XML holds the compiled model's numbers rounded, so a sim compiled from
             # it (as every replay builds one) differs from this one in the last digits, enough

@@ -686,11 +686,17 @@ impl Worker {
     /// One step, with the full reply collection records (state, gripper ramp).
     pub fn step(&mut self, action: &[f64]) -> Result<StepReply, WorkerError> {
         let mut r = self.call("step", json!({"op": "step", "action": action}))?;
+        let ObservedStep {
+            obs,
+            reward,
+            success,
+            done,
+        } = self.observed_step(&mut r)?;
         Ok(StepReply {
-            obs: self.obs("step", &mut r)?,
-            reward: self.field("step", &mut r, "reward")?,
-            success: self.field("step", &mut r, "success")?,
-            done: self.field("step", &mut r, "done")?,
+            obs,
+            reward,
+            success,
+            done,
             state: self.array("step", &mut r, "state")?,
             gripper_action: self.array("step", &mut r, "gripper_action")?,
         })
@@ -700,11 +706,16 @@ impl Worker {
     pub fn step_observed(&mut self, action: &[f64]) -> Result<ObservedStep, WorkerError> {
         let request = json!({"op": "step", "action": action, "reply": OBSERVED_STEP_FIELDS});
         let mut r = self.call("step", request)?;
+        self.observed_step(&mut r)
+    }
+
+    /// The fields every `step` reply has, full or lean.
+    fn observed_step(&mut self, r: &mut Response) -> Result<ObservedStep, WorkerError> {
         Ok(ObservedStep {
-            obs: self.obs("step", &mut r)?,
-            reward: self.field("step", &mut r, "reward")?,
-            success: self.field("step", &mut r, "success")?,
-            done: self.field("step", &mut r, "done")?,
+            obs: self.obs("step", r)?,
+            reward: self.field("step", r, "reward")?,
+            success: self.field("step", r, "success")?,
+            done: self.field("step", r, "done")?,
         })
     }
 
