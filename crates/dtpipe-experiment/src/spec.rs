@@ -139,15 +139,98 @@ pub struct SweepSpec {
     pub method: Option<String>,
 }
 
+/// Whether a file's top level names a `base` (a file that is not TOML at all has none: its
+/// error comes from the parse that follows).
+fn text_has_base(text: &str) -> bool {
+    toml::from_str::<toml::Table>(text).is_ok_and(|t| t.contains_key(BASE_KEY))
+}
+
+/// Reads one experiment file as a TOML table, its `base` (followed to the end of the chain)
+/// merged under it. `seen` holds the files already on the chain, so that a loop is an error.
+fn load_table(path: &Path, seen: &mut Vec<PathBuf>) -> Result<toml::Table> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut table: toml::Table = toml::from_str(&text)
+        .with_context(|| format!("{}: not a valid experiment file", path.display()))?;
+    let Some(base) = table.remove(BASE_KEY) else {
+        return Ok(table);
+    };
+    let base = base.as_str().with_context(|| {
+        format!(
+            "{}: `{BASE_KEY}` must be a file name (a string)",
+            path.display()
+        )
+    })?;
+    ensure!(
+        table.contains_key("name"),
+        "{}: a file with `{BASE_KEY}` must give its own `name` (its results go to \
+         results/<name>/, and the base's are not to be written over)",
+        path.display()
+    );
+    let base_path = path.parent().unwrap_or(Path::new("")).join(base);
+    let identity = base_path.canonicalize().with_context(|| {
+        format!(
+            "{}: cannot read its base {}",
+            path.display(),
+            base_path.display()
+        )
+    })?;
+    ensure!(
+        !seen.contains(&identity),
+        "{}: its `{BASE_KEY}` chain comes back to {}",
+        path.display(),
+        base_path.display()
+    );
+    seen.push(identity);
+    let mut merged = load_table(&base_path, seen)
+        .with_context(|| format!("{}: in its base {}", path.display(), base_path.display()))?;
+    for key in OWN_KEYS {
+        merged.remove(key);
+    }
+    for (key, value) in table {
+        match (merged.get_mut(&key), value) {
+            (Some(toml::Value::Table(under)), toml::Value::Table(over))
+                if MERGED_TABLES.contains(&key.as_str()) =>
+            {
+                under.extend(over);
+            }
+            (_, value) => {
+                merged.insert(key, value);
+            }
+        }
+    }
+    Ok(merged)
+}
+
 /// Where experiments keep their stage outputs unless told otherwise (not committed).
 const WORK_ROOT: &str = "out/experiments";
 
+/// The key by which a variant names the experiment file it starts from.
+const BASE_KEY: &str = "base";
+
+/// Tables a variant merges key by key into its base's (its own keys win); every other key it
+/// gives, `[[data]]` and `[[method]]` included, replaces the base's whole.
+const MERGED_TABLES: [&str; 5] = ["preprocess", "train", "curve", "eval", "sweep"];
+
+/// Keys a variant never takes from its base: they name its own table and directories, so that
+/// an ablation cannot write over the results it is compared with.
+const OWN_KEYS: [&str; 4] = ["name", "description", "work", "results"];
+
 impl Experiment {
+    /// Reads an experiment file. A file with `base = "other.toml"` (a path relative to the file)
+    /// is that experiment with this file's keys laid over it: an ablation says only what it
+    /// changes. The variant must give its own `name`.
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read {}", path.display()))?;
-        let spec: Self = toml::from_str(&text)
-            .with_context(|| format!("{}: not a valid experiment file", path.display()))?;
+        let parsed: Result<Self, _> = if text_has_base(&text) {
+            toml::Value::Table(load_table(path, &mut Vec::new())?).try_into()
+        } else {
+            // Straight from the text, so that a mistake is shown with its line.
+            toml::from_str(&text)
+        };
+        let spec =
+            parsed.with_context(|| format!("{}: not a valid experiment file", path.display()))?;
         spec.validate()
             .with_context(|| format!("{}: not a valid experiment", path.display()))?;
         Ok(spec)
@@ -330,6 +413,91 @@ seed = 2
         assert_eq!(spec.work_dir(), Path::new("out/experiments/tiny"));
         assert_eq!(spec.collect_dir(), Path::new("out/experiments/collect"));
         assert_eq!(spec.eval.horizon, 200);
+    }
+
+    /// A variant keeps its base's sources, schedule and evaluation, lays its own keys over the
+    /// base's tables, replaces the method list it gives, and names its own results.
+    #[test]
+    fn a_variant_is_its_base_with_its_own_keys_laid_over() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("tiny.toml"), TINY).unwrap();
+        std::fs::create_dir(dir.path().join("ablations")).unwrap();
+        let variant = dir.path().join("ablations/tiny-longer.toml");
+        std::fs::write(
+            &variant,
+            r#"
+base = "../tiny.toml"
+name = "tiny-longer"
+[train]
+steps = 40
+[[method]]
+name = "DT-3"
+context = 3
+[eval]
+episodes = 5
+"#,
+        )
+        .unwrap();
+        let base = Experiment::load(&dir.path().join("tiny.toml")).unwrap();
+        let spec = Experiment::load(&variant).unwrap();
+        assert_eq!(spec.name, "tiny-longer");
+        assert_eq!(spec.results_dir(), Path::new("results/tiny-longer"));
+        assert_eq!(spec.data.len(), 1);
+        assert_eq!(spec.data[0].collect, base.data[0].collect);
+        assert_eq!(spec.train["preset"].as_str(), Some("tiny"));
+        assert_eq!(spec.train["steps"].as_integer(), Some(40));
+        assert_eq!(spec.method.len(), 1);
+        assert_eq!(spec.method[0].name, "DT-3");
+        assert_eq!((spec.eval.episodes, spec.eval.seed), (5, base.eval.seed));
+        assert_eq!(spec.curve.every, base.curve.every);
+
+        // A variant of the variant follows the chain.
+        let twice = dir.path().join("ablations/tiny-longest.toml");
+        std::fs::write(
+            &twice,
+            "base = \"tiny-longer.toml\"\nname = \"tiny-longest\"\n[train]\nsteps = 80\n",
+        )
+        .unwrap();
+        let spec = Experiment::load(&twice).unwrap();
+        assert_eq!(spec.train["steps"].as_integer(), Some(80));
+        assert_eq!(spec.method[0].name, "DT-3");
+        assert_eq!(spec.eval.episodes, 5);
+    }
+
+    #[test]
+    fn a_variants_mistakes_name_its_file() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("tiny.toml"), TINY).unwrap();
+        let write_and_load = |file: &str, text: &str| {
+            let path = dir.path().join(file);
+            std::fs::write(&path, text).unwrap();
+            format!("{:#}", Experiment::load(&path).unwrap_err())
+        };
+        let e = write_and_load("nameless.toml", "base = \"tiny.toml\"\n");
+        assert!(
+            e.contains("nameless.toml") && e.contains("own `name`"),
+            "{e}"
+        );
+        let e = write_and_load("lost.toml", "base = \"gone.toml\"\nname = \"lost\"\n");
+        assert!(e.contains("lost.toml") && e.contains("gone.toml"), "{e}");
+        let e = write_and_load("loop.toml", "base = \"loop.toml\"\nname = \"loop\"\n");
+        assert!(e.contains("comes back to"), "{e}");
+        let e = write_and_load(
+            "typo.toml",
+            "base = \"tiny.toml\"\nname = \"typo\"\n[curve]\nevery_n = 3\n",
+        );
+        assert!(e.contains("typo.toml") && e.contains("every_n"), "{e}");
+        // What a variant inherits is checked too: validation runs on the merged file.
+        std::fs::write(
+            dir.path().join("bad.toml"),
+            TINY.replace("seed = 2", "seed = 1"),
+        )
+        .unwrap();
+        let e = write_and_load("on-bad.toml", "base = \"bad.toml\"\nname = \"on-bad\"\n");
+        assert!(
+            e.contains("on-bad.toml") && e.contains("fresh starts"),
+            "{e}"
+        );
     }
 
     #[test]
