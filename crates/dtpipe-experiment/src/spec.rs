@@ -139,19 +139,18 @@ pub struct SweepSpec {
     pub method: Option<String>,
 }
 
-/// Whether a file's top level names a `base` (a file that is not TOML at all has none: its
-/// error comes from the parse that follows).
-fn text_has_base(text: &str) -> bool {
-    toml::from_str::<toml::Table>(text).is_ok_and(|t| t.contains_key(BASE_KEY))
-}
-
-/// Reads one experiment file as a TOML table, its `base` (followed to the end of the chain)
-/// merged under it. `seen` holds the files already on the chain, so that a loop is an error.
-fn load_table(path: &Path, seen: &mut Vec<PathBuf>) -> Result<toml::Table> {
+/// Reads one file as a TOML table (a syntax error is shown with its line).
+fn read_table(path: &Path) -> Result<(String, toml::Table)> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let mut table: toml::Table = toml::from_str(&text)
+    let table = toml::from_str(&text)
         .with_context(|| format!("{}: not a valid experiment file", path.display()))?;
+    Ok((text, table))
+}
+
+/// One experiment file's table with its `base` (followed to the end of the chain) merged under
+/// it. `seen` holds the files already on the chain, so that a loop is an error.
+fn with_base(path: &Path, mut table: toml::Table, seen: &mut Vec<PathBuf>) -> Result<toml::Table> {
     let Some(base) = table.remove(BASE_KEY) else {
         return Ok(table);
     };
@@ -182,7 +181,8 @@ fn load_table(path: &Path, seen: &mut Vec<PathBuf>) -> Result<toml::Table> {
         base_path.display()
     );
     seen.push(identity);
-    let mut merged = load_table(&base_path, seen)
+    let mut merged = read_table(&base_path)
+        .and_then(|(_, base_table)| with_base(&base_path, base_table, seen))
         .with_context(|| format!("{}: in its base {}", path.display(), base_path.display()))?;
     for key in OWN_KEYS {
         merged.remove(key);
@@ -221,10 +221,9 @@ impl Experiment {
     /// is that experiment with this file's keys laid over it: an ablation says only what it
     /// changes. The variant must give its own `name`.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("cannot read {}", path.display()))?;
-        let parsed: Result<Self, _> = if text_has_base(&text) {
-            toml::Value::Table(load_table(path, &mut Vec::new())?).try_into()
+        let (text, table) = read_table(path)?;
+        let parsed: Result<Self, _> = if table.contains_key(BASE_KEY) {
+            toml::Value::Table(with_base(path, table, &mut Vec::new())?).try_into()
         } else {
             // Straight from the text, so that a mistake is shown with its line.
             toml::from_str(&text)
