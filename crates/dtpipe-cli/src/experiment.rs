@@ -42,6 +42,20 @@ pub struct Args {
     results: Option<PathBuf>,
 }
 
+/// Whether a stage died of Ctrl-C's signal itself (SIGINT, which POSIX numbers 2).
+fn killed_by_ctrl_c(status: &std::process::ExitStatus) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::ExitStatusExt;
+        status.signal() == Some(2)
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = status;
+        false
+    }
+}
+
 /// Runs each stage as `dtpipe <args>` (this same executable).
 struct ChildProcesses {
     exe: PathBuf,
@@ -58,7 +72,12 @@ impl Executor for ChildProcesses {
             .status()
             .with_context(|| format!("cannot start {}", self.exe.display()))?;
         // A child stopped by Ctrl-C saved what it had (training: a checkpoint) and exits 130.
-        if status.code() == Some(130) || self.stop.load(Ordering::SeqCst) {
+        // One hit before it installed its handler dies of the signal itself, and may be reaped
+        // before this process's handler thread has set `stop`: that is an interrupt too.
+        if status.code() == Some(130)
+            || killed_by_ctrl_c(&status)
+            || self.stop.load(Ordering::SeqCst)
+        {
             return Ok(false);
         }
         if !status.success() {
@@ -208,5 +227,17 @@ seed = 2
             e.contains("--warmup") && e.contains("not a valid stage"),
             "{e}"
         );
+    }
+
+    /// A stage that dies of Ctrl-C's signal before it could exit 130 counts as interrupted, and
+    /// a stage that exits 2 (an error) or dies of another signal does not.
+    #[cfg(unix)]
+    #[test]
+    fn a_stage_killed_by_ctrl_c_is_an_interrupt_not_a_failure() {
+        let status = |script: &str| Command::new("sh").args(["-c", script]).status().unwrap();
+        assert!(killed_by_ctrl_c(&status("kill -INT $$")));
+        assert!(!killed_by_ctrl_c(&status("exit 2")));
+        assert!(!killed_by_ctrl_c(&status("kill -TERM $$")));
+        assert!(!killed_by_ctrl_c(&status("true")));
     }
 }
