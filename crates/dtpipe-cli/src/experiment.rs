@@ -230,14 +230,22 @@ seed = 2
     }
 
     /// A stage that dies of Ctrl-C's signal before it could exit 130 counts as interrupted, and
-    /// a stage that exits 2 (an error) or dies of another signal does not.
+    /// a stage that exits 2 (an error) or dies of another signal does not. Built from raw wait
+    /// statuses: a child process could not be trusted to die of SIGINT, since a shell started in
+    /// the background hands its children SIGINT ignored.
     #[cfg(unix)]
     #[test]
     fn a_stage_killed_by_ctrl_c_is_an_interrupt_not_a_failure() {
-        let status = |script: &str| Command::new("sh").args(["-c", script]).status().unwrap();
-        assert!(killed_by_ctrl_c(&status("kill -INT $$")));
-        assert!(!killed_by_ctrl_c(&status("exit 2")));
-        assert!(!killed_by_ctrl_c(&status("kill -TERM $$")));
-        assert!(!killed_by_ctrl_c(&status("true")));
+        use std::os::unix::process::ExitStatusExt;
+        use std::process::ExitStatus;
+        // A wait status holds a killing signal in its low 7 bits, an exit code in bits 8-15.
+        let killed = |signal: i32| ExitStatus::from_raw(signal);
+        let exited = |code: i32| ExitStatus::from_raw(code << 8);
+        assert_eq!(killed(2).signal(), Some(2));
+        assert!(killed_by_ctrl_c(&killed(2)));
+        assert!(!killed_by_ctrl_c(&exited(2)));
+        assert!(!killed_by_ctrl_c(&exited(130)));
+        assert!(!killed_by_ctrl_c(&killed(15)));
+        assert!(!killed_by_ctrl_c(&exited(0)));
     }
 }
