@@ -5,6 +5,7 @@ use std::path::Path;
 
 use anyhow::{Result, anyhow};
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use dtpipe_eval::plot::register_font;
 use dtpipe_eval::stats::{Z95, wilson_interval};
@@ -29,6 +30,32 @@ fn colour(i: usize) -> RGBColor {
         RGBColor(23, 190, 207),
     ];
     PALETTE[i % PALETTE.len()]
+}
+
+/// Pixels before a legend name: its line key and a gap.
+const LEGEND_KEY: u32 = 28;
+/// The final-success figure's width per method, and its labels' line length and height.
+const FINAL_COLUMN: u32 = 130;
+const FINAL_LABEL_CHARS: usize = 16;
+const FINAL_LINE: u32 = 16;
+
+/// `text` in lines of at most `width` characters, broken between words (a longer word gets a
+/// line of its own); never empty.
+fn wrap_words(text: &str, width: usize) -> Vec<String> {
+    let mut lines: Vec<String> = Vec::new();
+    for word in text.split_whitespace() {
+        match lines.last_mut() {
+            Some(line) if line.chars().count() + 1 + word.chars().count() <= width => {
+                line.push(' ');
+                line.push_str(word);
+            }
+            _ => lines.push(word.to_string()),
+        }
+    }
+    if lines.is_empty() {
+        lines.push(String::new());
+    }
+    lines
 }
 
 /// A curve point: training step, success (%) and its 95% Wilson interval (%).
@@ -79,8 +106,17 @@ pub fn curves(results: &ExperimentResults, path: &Path) -> Result<()> {
     // intervals do not hide one another.
     let drawn = series.iter().filter(|(_, p)| !p.is_empty()).count().max(1);
     let dodge = x_max * 0.006;
+    let legend_font = ("sans-serif", 14).into_font();
+    // The legend column is as wide as its longest name: rows are named by what they change
+    // ("DT-3, bonus from dones, PH×16 MH×5"), and a clipped name hides the difference.
+    let widest = series
+        .iter()
+        .map(|(name, _)| legend_font.box_size(name).map_or(0, |(w, _)| w))
+        .max()
+        .unwrap_or(0);
+    let legend_width = (LEGEND_KEY + widest + 16).max(220);
     dtpipe_core::replace_atomically(path, |tmp| -> Result<()> {
-        let root = BitMapBackend::new(tmp, (1120, 560)).into_drawing_area();
+        let root = BitMapBackend::new(tmp, (900 + legend_width, 560)).into_drawing_area();
         root.fill(&WHITE).map_err(e)?;
         // The legend gets its own column: inside the plot it would hide some curve's points.
         let (plot_area, legend_area) = root.split_horizontally(900);
@@ -122,8 +158,8 @@ pub fn curves(results: &ExperimentResults, path: &Path) -> Result<()> {
             legend_area
                 .draw(&Text::new(
                     name.clone(),
-                    (28, y - 8),
-                    ("sans-serif", 14).into_font(),
+                    (LEGEND_KEY as i32, y - 8),
+                    legend_font.clone(),
                 ))
                 .map_err(e)?;
             let bar = c.mix(0.6).stroke_width(2);
@@ -147,9 +183,24 @@ pub fn curves(results: &ExperimentResults, path: &Path) -> Result<()> {
 pub fn finals(results: &ExperimentResults, path: &Path) -> Result<()> {
     register_font();
     let n = results.methods.len().max(1);
-    let names: Vec<String> = results.methods.iter().map(|m| m.name.clone()).collect();
+    // Row names are long and neighbours share their first words: each is wrapped to its own
+    // column under its mark, where one line each would run into the next.
+    let labels: Vec<Vec<String>> = results
+        .methods
+        .iter()
+        .map(|m| wrap_words(&m.name, FINAL_LABEL_CHARS))
+        .collect();
+    let label_lines = labels.iter().map(Vec::len).max().unwrap_or(1) as u32;
+    let label_font = ("sans-serif", 13).into_font();
     dtpipe_core::replace_atomically(path, |tmp| -> Result<()> {
-        let root = BitMapBackend::new(tmp, (240 + 110 * n as u32, 520)).into_drawing_area();
+        let root = BitMapBackend::new(
+            tmp,
+            (
+                240 + FINAL_COLUMN * n as u32,
+                470 + FINAL_LINE * label_lines,
+            ),
+        )
+        .into_drawing_area();
         root.fill(&WHITE).map_err(e)?;
         let mut chart = ChartBuilder::on(&root)
             .caption(
@@ -157,26 +208,30 @@ pub fn finals(results: &ExperimentResults, path: &Path) -> Result<()> {
                 ("sans-serif", 20),
             )
             .margin(16)
-            .x_label_area_size(70)
+            .x_label_area_size(16 + FINAL_LINE * label_lines)
             .y_label_area_size(56)
             .build_cartesian_2d(-0.5..(n as f64 - 0.5), 0.0..100.0)
             .map_err(e)?;
         chart
             .configure_mesh()
             .disable_x_mesh()
-            .x_labels(n)
-            .x_label_formatter(&|x| {
-                let i = x.round();
-                if (x - i).abs() < 1e-6 && i >= 0.0 {
-                    names.get(i as usize).cloned().unwrap_or_default()
-                } else {
-                    String::new()
-                }
-            })
+            .x_label_formatter(&|_| String::new())
             .y_desc("success rate (%)")
             .y_label_formatter(&|y| format!("{y:.0}"))
             .draw()
             .map_err(e)?;
+        let centred = TextStyle::from(label_font.clone()).pos(Pos::new(HPos::Center, VPos::Top));
+        for (i, lines) in labels.iter().enumerate() {
+            let (x, y) = chart.backend_coord(&(i as f64, 0.0));
+            for (l, line) in lines.iter().enumerate() {
+                root.draw(&Text::new(
+                    line.clone(),
+                    (x, y + 8 + (FINAL_LINE as i32) * l as i32),
+                    centred.clone(),
+                ))
+                .map_err(e)?;
+            }
+        }
         for (i, m) in results.methods.iter().enumerate() {
             let x = i as f64;
             let c = colour(i);
@@ -209,4 +264,24 @@ pub fn finals(results: &ExperimentResults, path: &Path) -> Result<()> {
         root.present().map_err(e)?;
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn labels_wrap_between_words_and_keep_every_word() {
+        let name = "DT-3, bonus from dones, PH×16 MH×5";
+        let lines = wrap_words(name, 16);
+        assert_eq!(lines, ["DT-3, bonus from", "dones, PH×16", "MH×5"]);
+        assert_eq!(lines.join(" "), name);
+        // A word longer than the line gets a line of its own, whole.
+        assert_eq!(
+            wrap_words("BC superlongmethodname x", 6),
+            ["BC", "superlongmethodname", "x"]
+        );
+        assert_eq!(wrap_words("BC", 16), ["BC"]);
+        assert_eq!(wrap_words("", 16), [""]);
+    }
 }
