@@ -123,6 +123,9 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
             && plan.contains("CPU hours"),
         "{plan}"
     );
+    // A report before anything ran says so, not only by showing every row pending.
+    let empty = ok(experiment(&file).arg("--report-only").output().unwrap());
+    assert!(empty.contains("nothing finished"), "{empty}");
 
     let log = ok(experiment(&file).output().unwrap());
     // Each run trains to its first curve point, rolls it out, then trains on from there.
@@ -262,6 +265,7 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
     // The table of what is finished, without running anything.
     let report = ok(experiment(&file).arg("--report-only").output().unwrap());
     assert!(!report.contains("run      "), "{report}");
+    assert!(!report.contains("nothing finished"), "{report}");
     let partial = results(&broken);
     assert_eq!(partial["complete"], false);
     let md = std::fs::read_to_string(broken.join("results/results.md")).unwrap();

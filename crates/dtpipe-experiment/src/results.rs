@@ -198,6 +198,15 @@ pub struct ExperimentResults {
     pub machines: BTreeMap<String, BTreeSet<String>>,
 }
 
+impl ExperimentResults {
+    /// Whether any run has trained, started training or been evaluated.
+    pub fn has_progress(&self) -> bool {
+        self.methods.iter().flat_map(|m| &m.seeds).any(|s| {
+            s.trained || s.trained_to.is_some() || !s.curve.is_empty() || !s.finals.is_empty()
+        })
+    }
+}
+
 /// What a run cost and where: its `wall_s` and `machines` entries.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct RunCost {

@@ -811,6 +811,16 @@ pub fn run(
     }
     if opts.report_only {
         let results = results::gather(plan, &timings, &recorded)?;
+        if !results.has_progress() {
+            // The records live in the results directory: a report written to a fresh one,
+            // away from the work directory, shows every row pending, which reads as lost runs.
+            log(&format!(
+                "nothing finished: no run has trained or been evaluated in {}, and {} records \
+                 none, so every row is pending",
+                plan.work.display(),
+                plan.experiment.results_dir().join("results.json").display()
+            ));
+        }
         results.write(plan, &plan.experiment.results_dir(), &opts.command)?;
         return Ok((Outcome::Complete, Some(results)));
     }
