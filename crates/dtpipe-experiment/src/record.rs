@@ -359,6 +359,19 @@ seed = 2
             "| 20 | 41/150 · 27.3% [20.8, 35.0], val -0.462 | |"
         );
         assert_eq!(row(40), "| 40 | 1/2 · 50.0% [9.5, 90.5] | |");
+
+        // A second seed: the pooled point, then each seed's successes in seed order.
+        let mut second = r.methods[0].seeds[0].clone();
+        second.seed = 1;
+        second.curve[0].success = Rate::new(7, 150);
+        r.methods[0].seeds.push(second);
+        let md = r.markdown(&p, "dtpipe experiment t.toml");
+        let curves = md.split("## Learning curves").nth(1).unwrap();
+        let row20 = curves.lines().find(|l| l.starts_with("| 20 |")).unwrap();
+        assert_eq!(
+            row20,
+            "| 20 | 48/300 · 16.0% [12.3, 20.6]; per seed 41 / 7, val -0.462 | |"
+        );
     }
 
     /// What a document may quote (`ExperimentResults::rates`) covers the pooled curve points the

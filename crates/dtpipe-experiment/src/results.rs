@@ -661,8 +661,9 @@ impl ExperimentResults {
         }
         md.push_str(&format!(
             "\n## Learning curves\n\nRollout success at each kept checkpoint ({} episodes per \
-             point and seed, eval seed {}; seeds pooled, 95% Wilson interval), and the validation \
-             loss logged there (first seed).\n\n![learning curves](curves.png)\n\n",
+             point and seed, eval seed {}; seeds pooled, 95% Wilson interval, then each seed's \
+             successes where a row has several), and the validation loss logged there (first \
+             seed).\n\n![learning curves](curves.png)\n\n",
             e.curve.episodes, e.curve.seed
         ));
         let steps: std::collections::BTreeSet<u64> = self
@@ -686,12 +687,24 @@ impl ExperimentResults {
                     .first()
                     .and_then(|s| s.curve.iter().find(|p| p.step == step))
                     .and_then(|p| p.val_loss);
+                // Pooled seeds hide how far apart they are: a row of several says each one's.
+                let per_seed: Vec<String> = m
+                    .seeds
+                    .iter()
+                    .filter_map(|s| s.curve.iter().find(|p| p.step == step))
+                    .map(|p| p.success.successes.to_string())
+                    .collect();
                 if n == 0 {
                     md.push_str(" |");
                 } else {
                     md.push_str(&format!(
-                        " {}{} |",
+                        " {}{}{} |",
                         Rate::new(k, n).text(),
+                        if per_seed.len() > 1 {
+                            format!("; per seed {}", per_seed.join(" / "))
+                        } else {
+                            String::new()
+                        },
                         val.map(|v| format!(", val {v:.3}")).unwrap_or_default()
                     ));
                 }
