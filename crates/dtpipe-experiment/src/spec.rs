@@ -152,6 +152,11 @@ fn read_table(path: &Path) -> Result<(String, toml::Table)> {
 /// it. `seen` holds the files already on the chain, so that a loop is an error.
 fn with_base(path: &Path, mut table: toml::Table, seen: &mut Vec<PathBuf>) -> Result<toml::Table> {
     let Some(base) = table.remove(BASE_KEY) else {
+        ensure!(
+            !table.contains_key(UNSET_KEY),
+            "{}: `{UNSET_KEY}` removes keys of a base, and the file names no `{BASE_KEY}`",
+            path.display()
+        );
         return Ok(table);
     };
     let base = base.as_str().with_context(|| {
@@ -187,6 +192,30 @@ fn with_base(path: &Path, mut table: toml::Table, seen: &mut Vec<PathBuf>) -> Re
     for key in OWN_KEYS {
         merged.remove(key);
     }
+    let unset = match table.remove(UNSET_KEY) {
+        None => Vec::new(),
+        Some(list) => list
+            .as_array()
+            .and_then(|a| a.iter().map(|v| v.as_str()).collect::<Option<Vec<_>>>())
+            .with_context(|| {
+                format!(
+                    "{}: `{UNSET_KEY}` must be a list of key names, e.g. [\"train.threads\"]",
+                    path.display()
+                )
+            })?
+            .into_iter()
+            .map(str::to_owned)
+            .collect(),
+    };
+    for key in &unset {
+        unset_key(&mut merged, &table, key).with_context(|| {
+            format!(
+                "{}: `{UNSET_KEY}` names `{key}`, which its base {} does not leave to it",
+                path.display(),
+                base_path.display()
+            )
+        })?;
+    }
     for (key, value) in table {
         match (merged.get_mut(&key), value) {
             (Some(toml::Value::Table(under)), toml::Value::Table(over))
@@ -202,11 +231,48 @@ fn with_base(path: &Path, mut table: toml::Table, seen: &mut Vec<PathBuf>) -> Re
     Ok(merged)
 }
 
+/// Removes `key` (a top-level key, or `table.key` inside one of [`MERGED_TABLES`]) from the
+/// base's merged table, before the variant's own keys are laid over it.
+fn unset_key(merged: &mut toml::Table, variant: &toml::Table, key: &str) -> Result<()> {
+    let removed = match key.split_once('.') {
+        None => {
+            ensure!(
+                !variant.contains_key(key),
+                "the file sets it too (a key is either unset or set)"
+            );
+            merged.remove(key)
+        }
+        Some((table, inner)) => {
+            ensure!(
+                MERGED_TABLES.contains(&table),
+                "only the keys of [{}] are unset one by one",
+                MERGED_TABLES.join("], [")
+            );
+            ensure!(
+                !variant
+                    .get(table)
+                    .and_then(toml::Value::as_table)
+                    .is_some_and(|t| t.contains_key(inner)),
+                "the file sets it too (a key is either unset or set)"
+            );
+            merged
+                .get_mut(table)
+                .and_then(toml::Value::as_table_mut)
+                .and_then(|t| t.remove(inner))
+        }
+    };
+    ensure!(removed.is_some(), "the base does not set it");
+    Ok(())
+}
+
 /// Where experiments keep their stage outputs unless told otherwise (not committed).
 const WORK_ROOT: &str = "out/experiments";
 
 /// The key by which a variant names the experiment file it starts from.
 const BASE_KEY: &str = "base";
+
+/// The key by which a variant lists the base's keys it removes (`["train.threads", "sweep"]`).
+const UNSET_KEY: &str = "unset";
 
 /// Tables a variant merges key by key into its base's (its own keys win); every other key it
 /// gives, `[[data]]` and `[[method]]` included, replaces the base's whole.
@@ -222,12 +288,13 @@ impl Experiment {
     /// changes. The variant must give its own `name`.
     pub fn load(path: &Path) -> Result<Self> {
         let (text, table) = read_table(path)?;
-        let parsed: Result<Self, _> = if table.contains_key(BASE_KEY) {
-            toml::Value::Table(with_base(path, table, &mut Vec::new())?).try_into()
-        } else {
-            // Straight from the text, so that a mistake is shown with its line.
-            toml::from_str(&text)
-        };
+        let parsed: Result<Self, _> =
+            if table.contains_key(BASE_KEY) || table.contains_key(UNSET_KEY) {
+                toml::Value::Table(with_base(path, table, &mut Vec::new())?).try_into()
+            } else {
+                // Straight from the text, so that a mistake is shown with its line.
+                toml::from_str(&text)
+            };
         let spec =
             parsed.with_context(|| format!("{}: not a valid experiment file", path.display()))?;
         spec.validate()
@@ -461,6 +528,63 @@ episodes = 5
         assert_eq!(spec.train["steps"].as_integer(), Some(80));
         assert_eq!(spec.method[0].name, "DT-3");
         assert_eq!(spec.eval.episodes, 5);
+    }
+
+    /// `unset` removes what a variant must not inherit, one key of a table or a whole key.
+    #[test]
+    fn a_variant_unsets_the_base_keys_it_names() {
+        let dir = tempfile::tempdir().unwrap();
+        let with_sweep = format!("{TINY}[sweep]\ntargets = \"0:500:2\"\nepisodes = 1\n");
+        std::fs::write(dir.path().join("tiny.toml"), with_sweep).unwrap();
+        let base = Experiment::load(&dir.path().join("tiny.toml")).unwrap();
+        assert!(base.train.contains_key("preset") && base.sweep.is_some());
+        let variant = dir.path().join("bare.toml");
+        std::fs::write(
+            &variant,
+            "base = \"tiny.toml\"\nname = \"bare\"\nunset = [\"train.preset\", \"sweep\"]\n",
+        )
+        .unwrap();
+        let spec = Experiment::load(&variant).unwrap();
+        assert!(!spec.train.contains_key("preset"), "{:?}", spec.train);
+        assert_eq!(spec.train["steps"], base.train["steps"]);
+        assert!(spec.sweep.is_none());
+
+        let write_and_load = |file: &str, text: &str| {
+            let path = dir.path().join(file);
+            std::fs::write(&path, text).unwrap();
+            format!("{:#}", Experiment::load(&path).unwrap_err())
+        };
+        let e = write_and_load(
+            "absent.toml",
+            "base = \"tiny.toml\"\nname = \"absent\"\nunset = [\"train.device\"]\n",
+        );
+        assert!(
+            e.contains("absent.toml") && e.contains("train.device") && e.contains("does not set"),
+            "{e}"
+        );
+        let e = write_and_load(
+            "both.toml",
+            "base = \"tiny.toml\"\nname = \"both\"\nunset = [\"train.steps\"]\n[train]\nsteps = 9\n",
+        );
+        assert!(
+            e.contains("train.steps") && e.contains("sets it too"),
+            "{e}"
+        );
+        let e = write_and_load(
+            "deep.toml",
+            "base = \"tiny.toml\"\nname = \"deep\"\nunset = [\"data.tag\"]\n",
+        );
+        assert!(e.contains("one by one"), "{e}");
+        let e = write_and_load(
+            "text.toml",
+            "base = \"tiny.toml\"\nname = \"text\"\nunset = \"sweep\"\n",
+        );
+        assert!(e.contains("list of key names"), "{e}");
+        let e = write_and_load("baseless.toml", &format!("unset = [\"sweep\"]\n{TINY}"));
+        assert!(
+            e.contains("baseless.toml") && e.contains("no `base`"),
+            "{e}"
+        );
     }
 
     #[test]
