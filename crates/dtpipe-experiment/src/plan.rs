@@ -8,7 +8,7 @@ use anyhow::{Context, Result, bail};
 use serde_json::{Value, json};
 use sha2::{Digest, Sha256};
 
-use crate::spec::{DataSource, Experiment, Flags};
+use crate::spec::{Actions, DataSource, Experiment, Flags};
 
 /// One `dtpipe` command line (the program itself is the caller's).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -189,6 +189,7 @@ pub struct EvalSettings {
     pub seed: u64,
     pub horizon: usize,
     pub target: Target,
+    pub actions: Actions,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -418,6 +419,7 @@ impl Plan {
             seed: c.seed,
             horizon: e.horizon,
             target: Target::One(e.target_rtg.clone()),
+            actions: e.actions,
         }
     }
 
@@ -428,6 +430,7 @@ impl Plan {
             seed: e.seed,
             horizon: e.horizon,
             target: Target::One(e.target_rtg.clone()),
+            actions: e.actions,
         }
     }
 
@@ -438,6 +441,7 @@ impl Plan {
             seed: e.seed,
             horizon: e.horizon,
             target: Target::Sweep(s.targets.clone()),
+            actions: e.actions,
         })
     }
 
@@ -462,12 +466,17 @@ impl Plan {
             Target::One(t) => json!({"target": t}),
             Target::Sweep(s) => json!({"sweep": s}),
         };
-        let key = key_of(&json!({
+        let mut key = json!({
             "episodes": settings.episodes,
             "seed": settings.seed,
             "horizon": settings.horizon,
             "target": target,
-        }));
+        });
+        // Sampled actions are what every report was keyed by before the choice existed.
+        if settings.actions == Actions::Mode {
+            key["actions"] = json!("mode");
+        }
+        let key = key_of(&key);
         let kind = match settings.target {
             Target::One(_) => "eval",
             Target::Sweep(_) => "sweep",
@@ -487,6 +496,10 @@ impl Plan {
         let inv = match &settings.target {
             Target::One(t) => inv.flag("target-rtg", t),
             Target::Sweep(s) => inv.flag("sweep-rtg", s),
+        };
+        let inv = match settings.actions {
+            Actions::Sample => inv,
+            Actions::Mode => inv.switch("mode"),
         };
         inv.path("report", &self.report_path(run, step, settings))
     }
@@ -717,6 +730,44 @@ mod tests {
         assert_ne!(
             Plan::new(e).unwrap().datasets[0].identity,
             base.datasets[0].identity
+        );
+    }
+
+    /// Mode actions reach every rollout's command line and key its reports apart; sampling
+    /// (the default) keeps the keys reports had before the choice existed.
+    #[test]
+    fn mode_actions_are_passed_on_and_keyed_apart() {
+        let sample = Plan::new(test_experiment("")).unwrap();
+        let mut e = test_experiment("");
+        e.eval.actions = Actions::Mode;
+        let mode = Plan::new(e).unwrap();
+        let run = &sample.runs[1];
+        assert_eq!(mode.runs[1].name, run.name, "the same trained run");
+        for (s, m) in [
+            (sample.curve_settings(), mode.curve_settings()),
+            (sample.final_settings(), mode.final_settings()),
+        ] {
+            let (si, mi) = (sample.eval(run, 20, &s), mode.eval(run, 20, &m));
+            assert!(!si.args.contains(&"--mode".to_string()), "{:?}", si.args);
+            assert!(mi.args.contains(&"--mode".to_string()), "{:?}", mi.args);
+            assert_ne!(
+                sample.report_path(run, 20, &s),
+                mode.report_path(run, 20, &m)
+            );
+        }
+        // The sample key is the one written before `actions` existed.
+        let settings = sample.final_settings();
+        let legacy = key_of(&json!({
+            "episodes": settings.episodes,
+            "seed": settings.seed,
+            "horizon": settings.horizon,
+            "target": {"target": "p95"},
+        }));
+        assert!(
+            sample
+                .report_path(run, 20, &settings)
+                .to_string_lossy()
+                .ends_with(&format!("-eval-{legacy}.json"))
         );
     }
 

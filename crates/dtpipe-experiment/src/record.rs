@@ -33,25 +33,38 @@ pub struct Recorded {
 /// does not stand for this plan's runs.
 pub fn settings_json(plan: &Plan) -> (Value, Value) {
     let e = &plan.experiment;
+    let mut eval = serde_json::json!({
+        "episodes": e.eval.episodes, "seed": e.eval.seed, "horizon": e.eval.horizon,
+        "target_rtg": e.eval.target_rtg,
+    });
+    with_actions(&mut eval, plan);
     (
         serde_json::json!({
             "every": e.curve.every, "episodes": e.curve.episodes, "seed": e.curve.seed,
         }),
-        serde_json::json!({
-            "episodes": e.eval.episodes, "seed": e.eval.seed, "horizon": e.eval.horizon,
-            "target_rtg": e.eval.target_rtg,
-        }),
+        eval,
     )
 }
 
 /// The sweep's settings as its record keeps them.
 pub fn sweep_settings_json(plan: &Plan) -> Value {
     match &plan.experiment.sweep {
-        Some(s) => serde_json::json!({
-            "targets": s.targets, "episodes": s.episodes, "horizon": plan.experiment.eval.horizon,
-            "seed": plan.experiment.eval.seed,
-        }),
+        Some(s) => {
+            let mut settings = serde_json::json!({
+                "targets": s.targets, "episodes": s.episodes,
+                "horizon": plan.experiment.eval.horizon, "seed": plan.experiment.eval.seed,
+            });
+            with_actions(&mut settings, plan);
+            settings
+        }
         None => Value::Null,
+    }
+}
+
+/// Records made before the choice existed sampled their actions, and say nothing of it.
+fn with_actions(settings: &mut Value, plan: &Plan) {
+    if plan.experiment.eval.actions == crate::spec::Actions::Mode {
+        settings["actions"] = serde_json::json!("mode");
     }
 }
 

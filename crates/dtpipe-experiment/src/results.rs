@@ -516,7 +516,7 @@ impl ExperimentResults {
         let ev = &e.eval;
         md.push_str(&format!(
             "\n## Results\n\n**ours**: success on {} fresh episodes per training seed (eval seed \
-             {}, horizon {}, target return {}, actions sampled) of the checkpoint each run's \
+             {}, horizon {}, target return {}, {}) of the checkpoint each run's \
              learning curve chose (most successes over {} episodes on other starts, eval seed \
              {}, every {} steps); seeds pooled, 95% Wilson interval. The interval counts \
              episodes, not training seeds: **per seed** shows how far the seeds differ. **last** \
@@ -527,6 +527,7 @@ impl ExperimentResults {
             ev.seed,
             ev.horizon,
             ev.target_rtg,
+            ev.actions.describe(),
             e.curve.episodes,
             e.curve.seed,
             e.curve.every

@@ -22,6 +22,11 @@ pub struct Experiment {
     /// Where stage outputs go (not committed) [default: out/experiments/<name>, with collected
     /// data shared across experiments in out/experiments/collect].
     pub work: Option<PathBuf>,
+    /// Use the default work directory of the experiment of this name (its data, trained runs
+    /// and policies) instead of one's own: for an experiment that evaluates another's runs
+    /// differently. Stages are keyed by their settings, so its own rollouts sit beside the
+    /// other's without replacing them. Collected data stays shared.
+    pub runs_of: Option<String>,
     /// Where the table and figures go (committed) [default: results/<name>].
     pub results: Option<PathBuf>,
     /// Env workers for collection and evaluation.
@@ -115,6 +120,30 @@ pub struct EvalSpec {
     /// Also evaluate the last and the best-validation checkpoints on the fresh starts.
     #[serde(default = "yes")]
     pub all_checkpoints: bool,
+    /// How a GMM or Gaussian policy picks its action in every rollout of the experiment
+    /// (curve, final and sweep): `dtpipe eval --sample` or `--mode`.
+    #[serde(default)]
+    pub actions: Actions,
+}
+
+/// `dtpipe eval`'s action selection.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Actions {
+    /// Sample from the policy's distribution.
+    #[default]
+    Sample,
+    /// The mean of the most likely component.
+    Mode,
+}
+
+impl Actions {
+    pub fn describe(self) -> &'static str {
+        match self {
+            Actions::Sample => "actions sampled",
+            Actions::Mode => "actions: the mode of the most likely component",
+        }
+    }
 }
 
 fn default_horizon() -> usize {
@@ -280,7 +309,7 @@ const MERGED_TABLES: [&str; 5] = ["preprocess", "train", "curve", "eval", "sweep
 
 /// Keys a variant never takes from its base: they name its own table and directories, so that
 /// an ablation cannot write over the results it is compared with.
-const OWN_KEYS: [&str; 4] = ["name", "description", "work", "results"];
+const OWN_KEYS: [&str; 5] = ["name", "description", "work", "runs-of", "results"];
 
 impl Experiment {
     /// Reads an experiment file. A file with `base = "other.toml"` (a path relative to the file)
@@ -303,9 +332,9 @@ impl Experiment {
     }
 
     pub fn work_dir(&self) -> PathBuf {
-        self.work
-            .clone()
-            .unwrap_or_else(|| Path::new(WORK_ROOT).join(&self.name))
+        self.work.clone().unwrap_or_else(|| {
+            Path::new(WORK_ROOT).join(self.runs_of.as_deref().unwrap_or(&self.name))
+        })
     }
 
     /// Where collected data goes. Its files are named by the hash of their collect settings, so
@@ -335,6 +364,10 @@ impl Experiment {
             self.name
         );
         ensure!(self.workers >= 1, "workers must be at least 1");
+        ensure!(
+            self.work.is_none() || self.runs_of.is_none(),
+            "`work` and `runs-of` both name a work directory: give one"
+        );
         ensure!(!self.data.is_empty(), "no [[data]] source");
         let mut tags = Vec::new();
         for d in &self.data {
@@ -465,7 +498,10 @@ seed = 2
                 "{}: name used twice",
                 spec.name
             );
-            assert!(spec.work_dir().ends_with(&spec.name));
+            assert!(
+                spec.work_dir()
+                    .ends_with(spec.runs_of.as_deref().unwrap_or(&spec.name))
+            );
             assert!(spec.results_dir().ends_with(&spec.name));
             found += 1;
         }
@@ -585,6 +621,44 @@ episodes = 5
             e.contains("baseless.toml") && e.contains("no `base`"),
             "{e}"
         );
+    }
+
+    /// `runs-of` works in another experiment's work directory, keeps the shared collection, and
+    /// is not inherited by a file that starts from it.
+    #[test]
+    fn an_experiment_can_evaluate_another_ones_runs() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("tiny.toml"), TINY).unwrap();
+        let write = |file: &str, text: &str| {
+            let path = dir.path().join(file);
+            std::fs::write(&path, text).unwrap();
+            Experiment::load(&path)
+        };
+        let mode = write(
+            "tiny-mode.toml",
+            "base = \"tiny.toml\"\nname = \"tiny-mode\"\nruns-of = \"tiny\"\n[eval]\nactions = \"mode\"\n",
+        )
+        .unwrap();
+        assert_eq!(mode.work_dir(), Path::new("out/experiments/tiny"));
+        assert_eq!(mode.collect_dir(), Path::new("out/experiments/collect"));
+        assert_eq!(mode.results_dir(), Path::new("results/tiny-mode"));
+        assert_eq!(mode.eval.actions, Actions::Mode);
+        let next = write(
+            "tiny-mode-longer.toml",
+            "base = \"tiny-mode.toml\"\nname = \"tiny-mode-longer\"\n[train]\nsteps = 40\n",
+        )
+        .unwrap();
+        assert_eq!(
+            next.work_dir(),
+            Path::new("out/experiments/tiny-mode-longer")
+        );
+        assert_eq!(next.eval.actions, Actions::Mode);
+        let e = write(
+            "both-dirs.toml",
+            "base = \"tiny.toml\"\nname = \"both-dirs\"\nruns-of = \"tiny\"\nwork = \"w\"\n",
+        )
+        .unwrap_err();
+        assert!(format!("{e:#}").contains("give one"), "{e:#}");
     }
 
     #[test]
