@@ -171,6 +171,12 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
     for png in ["curves.png", "final.png", "sweep.png"] {
         assert!(straight.join("results").join(png).is_file(), "{png}");
     }
+    // A finished experiment's plan has nothing left, the sweep included.
+    let plan = ok(experiment(&file).arg("--dry-run").output().unwrap());
+    assert!(
+        plan.contains("done          sweep 2 targets") && plan.contains("about 0.0 CPU hours"),
+        "{plan}"
+    );
 
     // Again in another directory, stopped by Ctrl-C once the first run's first curve point is
     // rolled out and its state carried into the results directory.

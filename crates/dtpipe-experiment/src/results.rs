@@ -794,7 +794,7 @@ fn measured_rate(plan: &Plan, run: &RunPlan) -> Result<Option<f64>> {
 /// of the named rows' runs and the data they need.
 pub fn estimate(
     plan: &Plan,
-    _timings: &Timings,
+    timings: &Timings,
     recorded: &Recorded,
     only: &[String],
 ) -> Result<Vec<String>> {
@@ -967,14 +967,32 @@ pub fn estimate(
             .next()
             .and_then(|n| n.parse().ok())
             .unwrap_or(1);
-        let secs = eval_secs(n * sweep.episodes);
-        total += secs;
-        lines.push(format!(
-            "      {:>6}  sweep {} targets × {} episodes",
-            minutes(secs),
-            n,
-            sweep.episodes
-        ));
+        // Once the table is whole its sweep's run is known, and may be swept already.
+        let done = match (
+            sweep_choice(plan, &gather(plan, timings, recorded)?),
+            plan.sweep_settings(),
+        ) {
+            (Some((run, step)), Some(settings)) => {
+                plan.report_path(run, step, &settings).exists()
+                    || recorded.sweep(plan, run, step).is_some()
+            }
+            _ => false,
+        };
+        if done {
+            lines.push(format!(
+                "done          sweep {} targets × {} episodes",
+                n, sweep.episodes
+            ));
+        } else {
+            let secs = eval_secs(n * sweep.episodes);
+            total += secs;
+            lines.push(format!(
+                "      {:>6}  sweep {} targets × {} episodes",
+                minutes(secs),
+                n,
+                sweep.episodes
+            ));
+        }
     }
     lines.push(format!(
         "left: about {:.1} CPU hours on this machine (estimates from the rates named on each line)",
