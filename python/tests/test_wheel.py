@@ -196,3 +196,18 @@ def test_the_readme_robosuite_loop_runs(lift_policy):
         sys.path.pop(0)
     success, steps = robosuite_loop.run(lift_policy, seed=5, horizon=15)
     assert steps == (success or 15)
+
+
+def test_an_episode_trace_follows_the_episode(lift_policy):
+    sys.path.insert(0, str(REPO / "python" / "examples"))
+    try:
+        import trace_episode
+    finally:
+        sys.path.pop(0)
+    rows, success = trace_episode.trace(lift_policy, seed=2**31 + 5, sample=False, horizon=12)
+    assert len(rows) == (success or 12)
+    assert [r[0] for r in rows] == list(range(1, len(rows) + 1))
+    assert all(len(r[1]) == 3 and -1.0 <= r[2] <= 1.0 and len(r[3]) == 3 for r in rows)
+    # The mode is deterministic: the same start gives the same trace.
+    again, _ = trace_episode.trace(lift_policy, seed=2**31 + 5, sample=False, horizon=12)
+    assert all(np.array_equal(a[1], b[1]) and np.array_equal(a[3], b[3]) for a, b in zip(rows, again))
