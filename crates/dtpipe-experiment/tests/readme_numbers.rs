@@ -170,12 +170,19 @@ fn every_result_the_readme_quotes_is_in_results() {
 fn a_mistyped_or_stale_quote_is_caught_with_its_line() {
     let results = committed_results();
     let q = Quotable::of(&results);
-    let (_, first) = &results[0];
-    let rate = first
-        .rates()
-        .into_iter()
-        .next()
-        .expect("a result with a rate");
+    // The first results with a rate and a three-point curve (a table still all pending has
+    // neither).
+    let (_, first) = results
+        .iter()
+        .find(|(_, r)| {
+            !r.rates().is_empty()
+                && r.methods
+                    .iter()
+                    .flat_map(|m| &m.seeds)
+                    .any(|s| s.curve.len() >= 3)
+        })
+        .expect("a result with a rate and a three-point curve");
+    let rate = first.rates().into_iter().next().unwrap();
     let good = rate.text().replace(" · ", " = ");
     let seed = first
         .methods
