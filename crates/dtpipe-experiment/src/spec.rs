@@ -239,7 +239,7 @@ fn with_base(path: &Path, mut table: toml::Table, seen: &mut Vec<PathBuf>) -> Re
     for key in &unset {
         unset_key(&mut merged, &table, key).with_context(|| {
             format!(
-                "{}: `{UNSET_KEY}` names `{key}`, which its base {} does not leave to it",
+                "{}: cannot unset `{key}` of its base {}",
                 path.display(),
                 base_path.display()
             )
