@@ -472,9 +472,8 @@ impl Plan {
             "horizon": settings.horizon,
             "target": target,
         });
-        // Sampled actions are what every report was keyed by before the choice existed.
-        if settings.actions == Actions::Mode {
-            key["actions"] = json!("mode");
+        if let Some(actions) = settings.actions.key() {
+            key["actions"] = json!(actions);
         }
         let key = key_of(&key);
         let kind = match settings.target {

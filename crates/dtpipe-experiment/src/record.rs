@@ -61,10 +61,10 @@ pub fn sweep_settings_json(plan: &Plan) -> Value {
     }
 }
 
-/// Records made before the choice existed sampled their actions, and say nothing of it.
+/// The action choice, as [`crate::spec::Actions::key`] keeps it.
 fn with_actions(settings: &mut Value, plan: &Plan) {
-    if plan.experiment.eval.actions == crate::spec::Actions::Mode {
-        settings["actions"] = serde_json::json!("mode");
+    if let Some(actions) = plan.experiment.eval.actions.key() {
+        settings["actions"] = serde_json::json!(actions);
     }
 }
 

@@ -973,7 +973,7 @@ pub fn estimate(
             plan.sweep_settings(),
         ) {
             (Some((run, step)), Some(settings)) => {
-                plan.report_path(run, step, &settings).exists()
+                read_report(&plan.report_path(run, step, &settings))?.is_some()
                     || recorded.sweep(plan, run, step).is_some()
             }
             _ => false,

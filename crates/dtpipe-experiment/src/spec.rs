@@ -138,6 +138,15 @@ pub enum Actions {
 }
 
 impl Actions {
+    /// What report keys and record settings hold of the choice: nothing for sampling, which is
+    /// what every report and record made before the choice existed did.
+    pub fn key(self) -> Option<&'static str> {
+        match self {
+            Actions::Sample => None,
+            Actions::Mode => Some("mode"),
+        }
+    }
+
     pub fn describe(self) -> &'static str {
         match self {
             Actions::Sample => "actions sampled",
@@ -474,6 +483,18 @@ episodes = 2
 seed = 2
 "#;
 
+    /// Writes `text` to `dir/file` and loads it.
+    fn write_and_load(dir: &Path, file: &str, text: &str) -> Result<Experiment> {
+        let path = dir.join(file);
+        std::fs::write(&path, text).unwrap();
+        Experiment::load(&path)
+    }
+
+    /// The error, with its whole context, of loading `text` written to `dir/file`.
+    fn load_error(dir: &Path, file: &str, text: &str) -> String {
+        format!("{:#}", write_and_load(dir, file, text).unwrap_err())
+    }
+
     fn parse(text: &str) -> Result<Experiment> {
         let spec: Experiment = toml::from_str(text)?;
         spec.validate()?;
@@ -585,12 +606,8 @@ episodes = 5
         assert_eq!(spec.train["steps"], base.train["steps"]);
         assert!(spec.sweep.is_none());
 
-        let write_and_load = |file: &str, text: &str| {
-            let path = dir.path().join(file);
-            std::fs::write(&path, text).unwrap();
-            format!("{:#}", Experiment::load(&path).unwrap_err())
-        };
-        let e = write_and_load(
+        let e = load_error(
+            dir.path(),
             "absent.toml",
             "base = \"tiny.toml\"\nname = \"absent\"\nunset = [\"train.device\"]\n",
         );
@@ -598,7 +615,8 @@ episodes = 5
             e.contains("absent.toml") && e.contains("train.device") && e.contains("does not set"),
             "{e}"
         );
-        let e = write_and_load(
+        let e = load_error(
+            dir.path(),
             "both.toml",
             "base = \"tiny.toml\"\nname = \"both\"\nunset = [\"train.steps\"]\n[train]\nsteps = 9\n",
         );
@@ -606,17 +624,23 @@ episodes = 5
             e.contains("train.steps") && e.contains("sets it too"),
             "{e}"
         );
-        let e = write_and_load(
+        let e = load_error(
+            dir.path(),
             "deep.toml",
             "base = \"tiny.toml\"\nname = \"deep\"\nunset = [\"data.tag\"]\n",
         );
         assert!(e.contains("one by one"), "{e}");
-        let e = write_and_load(
+        let e = load_error(
+            dir.path(),
             "text.toml",
             "base = \"tiny.toml\"\nname = \"text\"\nunset = \"sweep\"\n",
         );
         assert!(e.contains("list of key names"), "{e}");
-        let e = write_and_load("baseless.toml", &format!("unset = [\"sweep\"]\n{TINY}"));
+        let e = load_error(
+            dir.path(),
+            "baseless.toml",
+            &format!("unset = [\"sweep\"]\n{TINY}"),
+        );
         assert!(
             e.contains("baseless.toml") && e.contains("no `base`"),
             "{e}"
@@ -629,12 +653,8 @@ episodes = 5
     fn an_experiment_can_evaluate_another_ones_runs() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("tiny.toml"), TINY).unwrap();
-        let write = |file: &str, text: &str| {
-            let path = dir.path().join(file);
-            std::fs::write(&path, text).unwrap();
-            Experiment::load(&path)
-        };
-        let mode = write(
+        let mode = write_and_load(
+            dir.path(),
             "tiny-mode.toml",
             "base = \"tiny.toml\"\nname = \"tiny-mode\"\nruns-of = \"tiny\"\n[eval]\nactions = \"mode\"\n",
         )
@@ -643,7 +663,8 @@ episodes = 5
         assert_eq!(mode.collect_dir(), Path::new("out/experiments/collect"));
         assert_eq!(mode.results_dir(), Path::new("results/tiny-mode"));
         assert_eq!(mode.eval.actions, Actions::Mode);
-        let next = write(
+        let next = write_and_load(
+            dir.path(),
             "tiny-mode-longer.toml",
             "base = \"tiny-mode.toml\"\nname = \"tiny-mode-longer\"\n[train]\nsteps = 40\n",
         )
@@ -653,7 +674,8 @@ episodes = 5
             Path::new("out/experiments/tiny-mode-longer")
         );
         assert_eq!(next.eval.actions, Actions::Mode);
-        let e = write(
+        let e = write_and_load(
+            dir.path(),
             "both-dirs.toml",
             "base = \"tiny.toml\"\nname = \"both-dirs\"\nruns-of = \"tiny\"\nwork = \"w\"\n",
         )
@@ -665,21 +687,25 @@ episodes = 5
     fn a_variants_mistakes_name_its_file() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("tiny.toml"), TINY).unwrap();
-        let write_and_load = |file: &str, text: &str| {
-            let path = dir.path().join(file);
-            std::fs::write(&path, text).unwrap();
-            format!("{:#}", Experiment::load(&path).unwrap_err())
-        };
-        let e = write_and_load("nameless.toml", "base = \"tiny.toml\"\n");
+        let e = load_error(dir.path(), "nameless.toml", "base = \"tiny.toml\"\n");
         assert!(
             e.contains("nameless.toml") && e.contains("own `name`"),
             "{e}"
         );
-        let e = write_and_load("lost.toml", "base = \"gone.toml\"\nname = \"lost\"\n");
+        let e = load_error(
+            dir.path(),
+            "lost.toml",
+            "base = \"gone.toml\"\nname = \"lost\"\n",
+        );
         assert!(e.contains("lost.toml") && e.contains("gone.toml"), "{e}");
-        let e = write_and_load("loop.toml", "base = \"loop.toml\"\nname = \"loop\"\n");
+        let e = load_error(
+            dir.path(),
+            "loop.toml",
+            "base = \"loop.toml\"\nname = \"loop\"\n",
+        );
         assert!(e.contains("comes back to"), "{e}");
-        let e = write_and_load(
+        let e = load_error(
+            dir.path(),
             "typo.toml",
             "base = \"tiny.toml\"\nname = \"typo\"\n[curve]\nevery_n = 3\n",
         );
@@ -690,7 +716,11 @@ episodes = 5
             TINY.replace("seed = 2", "seed = 1"),
         )
         .unwrap();
-        let e = write_and_load("on-bad.toml", "base = \"bad.toml\"\nname = \"on-bad\"\n");
+        let e = load_error(
+            dir.path(),
+            "on-bad.toml",
+            "base = \"bad.toml\"\nname = \"on-bad\"\n",
+        );
         assert!(
             e.contains("on-bad.toml") && e.contains("fresh starts"),
             "{e}"
