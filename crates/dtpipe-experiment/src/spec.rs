@@ -509,8 +509,12 @@ seed = 2
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
             let text = std::fs::read_to_string(&path).unwrap_or_default();
-            // Training configurations (`dtpipe train --config`) live here too.
-            if path.extension().is_none_or(|e| e != "toml") || !text.contains("[[method]]") {
+            // Training configurations (`dtpipe train --config`) live here too; an experiment
+            // file has a `name` (a variant may give no `[[method]]`).
+            let experiment = toml::from_str::<toml::Table>(&text)
+                .map(|t| t.contains_key("name"))
+                .unwrap_or(false);
+            if path.extension().is_none_or(|e| e != "toml") || !experiment {
                 continue;
             }
             let spec = Experiment::load(&path).unwrap_or_else(|e| panic!("{e:#}"));
