@@ -184,7 +184,9 @@ mod tests {
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
             let text = std::fs::read_to_string(&path).unwrap();
-            if path.extension().is_none_or(|e| e != "toml") || !text.contains("[[method]]") {
+            if path.extension().is_none_or(|e| e != "toml")
+                || !dtpipe_experiment::spec::is_experiment_text(&text)
+            {
                 continue;
             }
             let experiment = Experiment::load(&path).unwrap_or_else(|e| panic!("{e:#}"));

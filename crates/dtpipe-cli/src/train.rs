@@ -603,12 +603,10 @@ mod tests {
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
             let text = std::fs::read_to_string(&path).unwrap();
-            // Experiment files (`dtpipe experiment`, each with its `name`; a variant may give
-            // no `[[method]]`) are checked by that command's tests.
-            let experiment = toml::from_str::<toml::Table>(&text)
-                .map(|t| t.contains_key("name"))
-                .unwrap_or(false);
-            if path.extension().is_some_and(|e| e == "toml") && !experiment {
+            // Experiment files (`dtpipe experiment`) are checked by that command's tests.
+            if path.extension().is_some_and(|e| e == "toml")
+                && !dtpipe_experiment::spec::is_experiment_text(&text)
+            {
                 let file = read_file(&path).unwrap_or_else(|e| panic!("{e:#}"));
                 assert!(
                     file.data.is_some() && file.out.is_some(),

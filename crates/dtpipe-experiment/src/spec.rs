@@ -320,6 +320,13 @@ const MERGED_TABLES: [&str; 5] = ["preprocess", "train", "curve", "eval", "sweep
 /// an ablation cannot write over the results it is compared with.
 const OWN_KEYS: [&str; 5] = ["name", "description", "work", "runs-of", "results"];
 
+/// Whether a `pipelines/` file's text is an experiment (`dtpipe experiment`) rather than a
+/// training configuration (`dtpipe train --config`): an experiment must give its `name`, where a
+/// variant may give no `[[method]]`.
+pub fn is_experiment_text(text: &str) -> bool {
+    toml::from_str::<toml::Table>(text).is_ok_and(|t| t.contains_key("name"))
+}
+
 impl Experiment {
     /// Reads an experiment file. A file with `base = "other.toml"` (a path relative to the file)
     /// is that experiment with this file's keys laid over it: an ablation says only what it
@@ -509,12 +516,8 @@ seed = 2
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
             let text = std::fs::read_to_string(&path).unwrap_or_default();
-            // Training configurations (`dtpipe train --config`) live here too; an experiment
-            // file has a `name` (a variant may give no `[[method]]`).
-            let experiment = toml::from_str::<toml::Table>(&text)
-                .map(|t| t.contains_key("name"))
-                .unwrap_or(false);
-            if path.extension().is_none_or(|e| e != "toml") || !experiment {
+            // Training configurations (`dtpipe train --config`) live here too.
+            if path.extension().is_none_or(|e| e != "toml") || !is_experiment_text(&text) {
                 continue;
             }
             let spec = Experiment::load(&path).unwrap_or_else(|e| panic!("{e:#}"));
