@@ -50,6 +50,7 @@ PASSTHROUGH_FLAGS = (
     "timeout",
     "max_retries",
     "batching",
+    "select",
 )
 
 

@@ -24,9 +24,9 @@ def policies(tmp_path_factory):
     return {name: tiny_policy(tmp, name, method, k) for name, method, k in [("dt", "dt", 4), ("bc", "bc", 1)]}
 
 
-def episodes_for(policy, n=3, steps=9, seed=0):
+def episodes_for(policy, n=4, steps=9, seed=0):
     """Observations near the training data's scale, rewards with a success bonus, per-episode
-    targets and seeds (one in mode selection)."""
+    targets and seeds (one in mode selection, one with the component mean)."""
     rng = np.random.default_rng(seed)
     eps = []
     for i in range(n):
@@ -35,7 +35,7 @@ def episodes_for(policy, n=3, steps=9, seed=0):
         rewards[-1] = 480.0 - i
         eps.append({
             "obs": obs, "rewards": rewards, "target": ["p95", 300.5, "p50"][i % 3],
-            "seed": 7 + i, "sample": i != 2,
+            "seed": 7 + i, "sample": i != 2, "select": "component-mean" if i == 3 else None,
         })
     return eps
 
@@ -43,7 +43,8 @@ def episodes_for(policy, n=3, steps=9, seed=0):
 def rust_actions(path, eps, tmp_path):
     request = {"episodes": [
         {"obs": e["obs"].tolist(), "rewards": e["rewards"].tolist(), "target": e["target"],
-         "seed": e["seed"], "sample": e["sample"]}
+         "seed": e["seed"], "sample": e["sample"],
+         **({"select": e["select"]} if e["select"] else {})}
         for e in eps
     ]}
     (tmp_path / "in.json").write_text(json.dumps(request))
@@ -60,7 +61,8 @@ def test_actions_equal_the_rust_runtimes_bit_for_bit(policies, name, tmp_path):
 
     # One episode at a time, float32 observations.
     for e, expected in zip(eps, want):
-        episode = policy.episode(target=e["target"], seed=e["seed"], sample=e["sample"])
+        episode = policy.episode(target=e["target"], seed=e["seed"], sample=e["sample"],
+                                 select=e["select"])
         got = []
         for obs, reward in zip(e["obs"], e["rewards"]):
             action = episode.act(obs)
@@ -71,7 +73,8 @@ def test_actions_equal_the_rust_runtimes_bit_for_bit(policies, name, tmp_path):
         assert episode.steps == len(e["obs"])
 
     # The same episodes in batches (the ones still running at each step), float64 input.
-    live = [policy.episode(target=e["target"], seed=e["seed"], sample=e["sample"]) for e in eps]
+    live = [policy.episode(target=e["target"], seed=e["seed"], sample=e["sample"], select=e["select"])
+            for e in eps]
     got = [[] for _ in eps]
     for t in range(max(len(e["obs"]) for e in eps)):
         idx = [i for i, e in enumerate(eps) if t < len(e["obs"])]
@@ -115,6 +118,10 @@ def test_bad_input_raises_with_the_runtimes_message(policies, tmp_path):
         episode.act([0.0] * policy.obs_dim)
     with pytest.raises(ValueError, match="p<0..100>"):
         policy.episode(target="p200")
+    with pytest.raises(ValueError, match="unknown action selection `median`.*component-mean"):
+        policy.episode(select="median")
+    with pytest.raises(ValueError, match="give one of them"):
+        policy.episode(select="component-mean", sample=False)
     with pytest.raises(ValueError, match="2 episodes but 1 rows"):
         policy.act_batch([policy.episode(), policy.episode()], np.zeros((1, policy.obs_dim)))
     same = policy.episode()

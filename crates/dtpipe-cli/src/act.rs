@@ -44,6 +44,9 @@ struct EpisodeIn {
     seed: u64,
     #[serde(default = "yes")]
     sample: bool,
+    /// `dtpipe eval --select`'s rule by name; overrides `sample`.
+    #[serde(default)]
+    select: Option<String>,
 }
 
 fn yes() -> bool {
@@ -95,10 +98,12 @@ pub fn run(args: Args) -> Result<()> {
                 .episode(EpisodeOptions {
                     target: target_of(&e.target)
                         .with_context(|| format!("{}: episode {i}", args.input.display()))?,
-                    selection: if e.sample {
-                        ActionSelection::Sample
-                    } else {
-                        ActionSelection::Mode
+                    selection: match &e.select {
+                        Some(rule) => rule
+                            .parse()
+                            .with_context(|| format!("{}: episode {i}", args.input.display()))?,
+                        None if e.sample => ActionSelection::Sample,
+                        None => ActionSelection::Mode,
                     },
                     seed: e.seed,
                 })

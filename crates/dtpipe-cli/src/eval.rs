@@ -19,7 +19,7 @@ pub struct Args {
     policy: Option<PathBuf>,
     /// Evaluate the scripted collection controllers instead of a policy: the env's reference
     /// score. Needs --task.
-    #[arg(long, conflicts_with_all = ["policy", "target_rtg", "sweep_rtg", "sample", "mode", "env_source"], requires = "task")]
+    #[arg(long, conflicts_with_all = ["policy", "target_rtg", "sweep_rtg", "sample", "mode", "select", "env_source"], requires = "task")]
     scripted: bool,
     /// The scripted controller's skill preset: ph, mh-better, mh-okay, mh-worse, mg-1 … mg-4.
     #[arg(long, default_value = "ph", requires = "scripted")]
@@ -57,10 +57,15 @@ pub struct Args {
     /// [default: none: one target, --target-rtg].
     #[arg(long, conflicts_with = "target_rtg")]
     sweep_rtg: Option<String>,
-    /// Sample actions from the policy's distribution (the default).
+    /// How an action is chosen from the head's distribution: `sample` draws from it (the
+    /// default); `mode` takes the mean of the most likely component; `component-mean` draws a
+    /// component by its weight and takes its mean (robomimic's GMM evaluation).
+    #[arg(long, value_name = "RULE", value_parser = parse_selection, conflicts_with_all = ["sample", "mode"])]
+    select: Option<ActionSelection>,
+    /// Shorthand for --select sample.
     #[arg(long, conflicts_with = "mode")]
     sample: bool,
-    /// Take the mode of the most likely component instead of sampling.
+    /// Shorthand for --select mode.
     #[arg(long)]
     mode: bool,
     /// Seed of the evaluation's env starts (all at or above 2^31, never a collection seed).
@@ -125,6 +130,11 @@ impl From<TaskArg> for Task {
             TaskArg::Can => Task::Can,
         }
     }
+}
+
+fn parse_selection(s: &str) -> Result<ActionSelection, String> {
+    s.parse()
+        .map_err(|e: dtpipe_runtime::RuntimeError| e.to_string())
 }
 
 /// `A:B` with A < B.
@@ -206,9 +216,10 @@ pub fn run(args: Args) -> Result<()> {
             };
             AgentSpec::Policy {
                 path: path.clone(),
-                selection: match (args.sample, args.mode) {
-                    (_, true) => ActionSelection::Mode,
-                    _ => ActionSelection::Sample,
+                selection: match (args.select, args.mode) {
+                    (Some(rule), _) => rule,
+                    (None, true) => ActionSelection::Mode,
+                    (None, false) => ActionSelection::Sample,
                 },
                 targets,
                 env_source: args.env_source.clone(),

@@ -239,13 +239,7 @@ pub fn run(
                 agent: AgentInfo {
                     kind: "policy".into(),
                     policy: Some(path.display().to_string()),
-                    selection: Some(
-                        match selection {
-                            ActionSelection::Sample => "sample",
-                            ActionSelection::Mode => "mode",
-                        }
-                        .into(),
-                    ),
+                    selection: Some(selection.name().into()),
                     skill: None,
                     threads: Some(opts.policy_threads),
                 },

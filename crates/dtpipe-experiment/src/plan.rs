@@ -498,7 +498,7 @@ impl Plan {
         };
         let inv = match settings.actions {
             Actions::Sample => inv,
-            Actions::Mode => inv.switch("mode"),
+            other => inv.flag("select", other.selection()),
         };
         inv.path("report", &self.report_path(run, step, settings))
     }
@@ -732,28 +732,40 @@ mod tests {
         );
     }
 
-    /// Mode actions reach every rollout's command line and key its reports apart; sampling
-    /// (the default) keeps the keys reports had before the choice existed.
+    /// A rule other than sampling reaches every rollout's command line (`--select RULE`) and
+    /// keys its reports apart; sampling (the default) keeps the keys reports had before the
+    /// choice existed.
     #[test]
-    fn mode_actions_are_passed_on_and_keyed_apart() {
+    fn action_rules_are_passed_on_and_keyed_apart() {
         let sample = Plan::new(test_experiment("")).unwrap();
-        let mut e = test_experiment("");
-        e.eval.actions = Actions::Mode;
-        let mode = Plan::new(e).unwrap();
         let run = &sample.runs[1];
-        assert_eq!(mode.runs[1].name, run.name, "the same trained run");
-        for (s, m) in [
-            (sample.curve_settings(), mode.curve_settings()),
-            (sample.final_settings(), mode.final_settings()),
+        let mut paths = vec![sample.report_path(run, 20, &sample.final_settings())];
+        for (actions, name) in [
+            (Actions::Mode, "mode"),
+            (Actions::ComponentMean, "component-mean"),
         ] {
-            let (si, mi) = (sample.eval(run, 20, &s), mode.eval(run, 20, &m));
-            assert!(!si.args.contains(&"--mode".to_string()), "{:?}", si.args);
-            assert!(mi.args.contains(&"--mode".to_string()), "{:?}", mi.args);
-            assert_ne!(
-                sample.report_path(run, 20, &s),
-                mode.report_path(run, 20, &m)
-            );
+            let mut e = test_experiment("");
+            e.eval.actions = actions;
+            let other = Plan::new(e).unwrap();
+            assert_eq!(other.runs[1].name, run.name, "the same trained run");
+            for (s, o) in [
+                (sample.curve_settings(), other.curve_settings()),
+                (sample.final_settings(), other.final_settings()),
+            ] {
+                let (si, oi) = (sample.eval(run, 20, &s), other.eval(run, 20, &o));
+                assert!(!si.args.iter().any(|a| a == "--select"), "{:?}", si.args);
+                let at = oi
+                    .args
+                    .iter()
+                    .position(|a| a == "--select")
+                    .expect("--select");
+                assert_eq!(oi.args[at + 1], name, "{:?}", oi.args);
+            }
+            paths.push(other.report_path(run, 20, &other.final_settings()));
         }
+        paths.sort();
+        paths.dedup();
+        assert_eq!(paths.len(), 3, "each rule keys its own reports: {paths:?}");
         // The sample key is the one written before `actions` existed.
         let settings = sample.final_settings();
         let legacy = key_of(&json!({
@@ -767,6 +779,20 @@ mod tests {
                 .report_path(run, 20, &settings)
                 .to_string_lossy()
                 .ends_with(&format!("-eval-{legacy}.json"))
+        );
+        // And the mode's is the one its reports had when mode was the only other rule.
+        let mode_key = key_of(&json!({
+            "episodes": settings.episodes,
+            "seed": settings.seed,
+            "horizon": settings.horizon,
+            "target": {"target": "p95"},
+            "actions": "mode",
+        }));
+        assert!(
+            paths.iter().any(|p| p
+                .to_string_lossy()
+                .ends_with(&format!("-eval-{mode_key}.json"))),
+            "{paths:?}"
         );
     }
 

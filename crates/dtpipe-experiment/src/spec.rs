@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail, ensure};
+use dtpipe_runtime::ActionSelection;
 use serde::Deserialize;
 
 /// A stage's options: flag name (without `--`) → value. Sorted, so a key hashes the same
@@ -135,15 +136,26 @@ pub enum Actions {
     Sample,
     /// The mean of the most likely component.
     Mode,
+    /// A component drawn by its weight, then its mean (robomimic's GMM evaluation).
+    ComponentMean,
 }
 
 impl Actions {
+    /// The runtime's rule, whose name `dtpipe eval --select` takes.
+    pub fn selection(self) -> ActionSelection {
+        match self {
+            Actions::Sample => ActionSelection::Sample,
+            Actions::Mode => ActionSelection::Mode,
+            Actions::ComponentMean => ActionSelection::ComponentMean,
+        }
+    }
+
     /// What report keys and record settings hold of the choice: nothing for sampling, which is
     /// what every report and record made before the choice existed did.
     pub fn key(self) -> Option<&'static str> {
         match self {
             Actions::Sample => None,
-            Actions::Mode => Some("mode"),
+            other => Some(other.selection().name()),
         }
     }
 
@@ -151,6 +163,9 @@ impl Actions {
         match self {
             Actions::Sample => "actions sampled",
             Actions::Mode => "actions: the mode of the most likely component",
+            Actions::ComponentMean => {
+                "actions: the mean of a component drawn by its weight (robomimic's GMM evaluation)"
+            }
         }
     }
 }

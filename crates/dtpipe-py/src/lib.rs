@@ -194,13 +194,16 @@ impl Policy {
 
     /// A new episode: conditioned on `target` (`"p95"`, a percentile of the training returns,
     /// or a number), actions sampled with a generator seeded by `seed` (or, with
-    /// `sample=False`, the mode of the most likely component).
-    #[pyo3(signature = (target = None, seed = 0, sample = true))]
+    /// `sample=False`, the mode of the most likely component). `select` names the rule
+    /// instead, as `dtpipe eval --select` does: `"sample"`, `"mode"` or `"component-mean"`
+    /// (a component drawn by its weight, then its mean: robomimic's GMM evaluation).
+    #[pyo3(signature = (target = None, seed = 0, sample = true, select = None))]
     fn episode(
         &self,
         target: Option<&Bound<'_, PyAny>>,
         seed: u64,
         sample: bool,
+        select: Option<&str>,
     ) -> PyResult<Episode> {
         let target = match target {
             Some(t) => parse_target(t)?,
@@ -210,10 +213,15 @@ impl Policy {
             .inner
             .episode(EpisodeOptions {
                 target,
-                selection: if sample {
-                    ActionSelection::Sample
-                } else {
-                    ActionSelection::Mode
+                selection: match select {
+                    Some(rule) if !sample => {
+                        return Err(PyValueError::new_err(format!(
+                            "select={rule:?} and sample=False: give one of them"
+                        )));
+                    }
+                    Some(rule) => rule.parse().map_err(to_py)?,
+                    None if sample => ActionSelection::Sample,
+                    None => ActionSelection::Mode,
                 },
                 seed,
             })

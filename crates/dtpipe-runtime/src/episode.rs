@@ -54,6 +54,50 @@ pub enum ActionSelection {
     Sample,
     /// tanh of the mean of the most likely component (the deterministic head's output).
     Mode,
+    /// A component drawn by its weight, then tanh of that component's mean, with no noise
+    /// around it: robomimic's GMM evaluation (`low_noise_eval`). A Gaussian head has one
+    /// component, so this is its mode.
+    ComponentMean,
+}
+
+impl ActionSelection {
+    pub const ALL: [ActionSelection; 3] = [
+        ActionSelection::Sample,
+        ActionSelection::Mode,
+        ActionSelection::ComponentMean,
+    ];
+
+    /// The rule's name in the CLI (`--select`), the wheel, reports and experiment files.
+    pub fn name(self) -> &'static str {
+        match self {
+            ActionSelection::Sample => "sample",
+            ActionSelection::Mode => "mode",
+            ActionSelection::ComponentMean => "component-mean",
+        }
+    }
+}
+
+impl std::fmt::Display for ActionSelection {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for ActionSelection {
+    type Err = RuntimeError;
+
+    fn from_str(s: &str) -> Result<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|rule| rule.name() == s)
+            .ok_or_else(|| {
+                let names: Vec<_> = Self::ALL.iter().map(|r| r.name()).collect();
+                RuntimeError::Usage(format!(
+                    "unknown action selection `{s}` (expected one of: {})",
+                    names.join(", ")
+                ))
+            })
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -419,7 +463,7 @@ fn select(
         HeadKind::Gaussian => {
             let mean = row("mean_last", a)?;
             match selection {
-                ActionSelection::Mode => squash(mean),
+                ActionSelection::Mode | ActionSelection::ComponentMean => squash(mean),
                 ActionSelection::Sample => {
                     let log_std = row("log_std_last", a)?;
                     squash(draw(&mean, &log_std, rng))
@@ -428,26 +472,46 @@ fn select(
         }
         HeadKind::Gmm => {
             let m = meta.modes;
-            let means = row("means_last", m * a)?;
-            let logits = row("logits_last", m)?;
-            let k = match selection {
-                ActionSelection::Mode => argmax(&logits),
-                ActionSelection::Sample => categorical(&logits, rng.uniform()),
+            let log_stds = match selection {
+                ActionSelection::Sample => Some(row("log_stds_last", m * a)?),
+                _ => None,
             };
-            let mean = &means[k * a..(k + 1) * a];
-            match selection {
-                ActionSelection::Mode => squash(mean.to_vec()),
-                ActionSelection::Sample => {
-                    let log_stds = row("log_stds_last", m * a)?;
-                    squash(draw(mean, &log_stds[k * a..(k + 1) * a], rng))
-                }
-            }
+            squash(gmm_action(
+                &row("means_last", m * a)?,
+                &row("logits_last", m)?,
+                log_stds.as_deref(),
+                selection,
+                rng,
+            ))
         }
     };
     if let Some(bad) = action.iter().find(|v| !v.is_finite()) {
         fail!(Run, "the policy produced a non-finite action value ({bad})");
     }
     Ok(action)
+}
+
+/// The pre-tanh action of a GMM with `logits.len()` components (`means` and `log_stds` are
+/// component-major); `log_stds` is needed only to sample.
+fn gmm_action(
+    means: &[f64],
+    logits: &[f64],
+    log_stds: Option<&[f64]>,
+    selection: ActionSelection,
+    rng: &mut Rng,
+) -> Vec<f64> {
+    let a = means.len() / logits.len();
+    let k = match selection {
+        ActionSelection::Mode => argmax(logits),
+        ActionSelection::Sample | ActionSelection::ComponentMean => {
+            categorical(logits, rng.uniform())
+        }
+    };
+    let mean = &means[k * a..(k + 1) * a];
+    match (selection, log_stds) {
+        (ActionSelection::Sample, Some(log_stds)) => draw(mean, &log_stds[k * a..(k + 1) * a], rng),
+        _ => mean.to_vec(),
+    }
 }
 
 fn draw(mean: &[f64], log_std: &[f64], rng: &mut Rng) -> Vec<f64> {
@@ -493,5 +557,81 @@ mod tests {
         assert_eq!(categorical(&logits, 0.26), 1);
         assert_eq!(categorical(&logits, 0.999_999), 1);
         assert_eq!(argmax(&[0.1, 2.0, -1.0]), 1);
+    }
+
+    #[test]
+    fn selection_names_round_trip() {
+        for rule in ActionSelection::ALL {
+            assert_eq!(rule.name().parse::<ActionSelection>().unwrap(), rule);
+        }
+        let err = "median".parse::<ActionSelection>().unwrap_err().to_string();
+        assert!(
+            err.contains("median") && err.contains("component-mean"),
+            "{err}"
+        );
+    }
+
+    /// Two components in one dimension: the second is 3 times as likely and sits at 1.0.
+    const MEANS: [f64; 2] = [-1.0, 1.0];
+    const LOG_STDS: [f64; 2] = [-3.0, -3.0];
+    fn logits() -> [f64; 2] {
+        [0.0, (3.0f64).ln()]
+    }
+
+    #[test]
+    fn component_mean_draws_a_component_and_adds_no_noise() {
+        let mut rng = Rng::new(7);
+        let mut picks = [0usize; 2];
+        for _ in 0..4000 {
+            let u = gmm_action(
+                &MEANS,
+                &logits(),
+                None,
+                ActionSelection::ComponentMean,
+                &mut rng,
+            );
+            let k = MEANS
+                .iter()
+                .position(|&m| m == u[0])
+                .expect("exactly a mean");
+            picks[k] += 1;
+        }
+        let share = picks[1] as f64 / 4000.0;
+        assert!((share - 0.75).abs() < 0.03, "{picks:?}");
+    }
+
+    #[test]
+    fn component_mean_takes_the_component_sampling_would_take() {
+        for seed in 0..50 {
+            let (mut a, mut b) = (Rng::new(seed), Rng::new(seed));
+            let sampled = gmm_action(
+                &MEANS,
+                &logits(),
+                Some(&LOG_STDS),
+                ActionSelection::Sample,
+                &mut a,
+            );
+            let mean = gmm_action(
+                &MEANS,
+                &logits(),
+                None,
+                ActionSelection::ComponentMean,
+                &mut b,
+            );
+            // The means are 2 apart and the noise's sd is e^-3 ~ 0.05: a draw stays by its mean.
+            let nearest = if sampled[0] > 0.0 { 1.0 } else { -1.0 };
+            assert_eq!(mean[0], nearest, "seed {seed}: sampled {sampled:?}");
+        }
+    }
+
+    #[test]
+    fn mode_takes_the_most_likely_component_whatever_the_draw() {
+        let mut rng = Rng::new(0);
+        for _ in 0..20 {
+            let u = gmm_action(&MEANS, &logits(), None, ActionSelection::Mode, &mut rng);
+            assert_eq!(u, vec![1.0]);
+        }
+        let u = gmm_action(&MEANS, &[2.0, 0.0], None, ActionSelection::Mode, &mut rng);
+        assert_eq!(u, vec![-1.0]);
     }
 }

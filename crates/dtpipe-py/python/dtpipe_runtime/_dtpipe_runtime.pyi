@@ -1,7 +1,7 @@
 """Type stubs of the Rust extension module (crates/dtpipe-py/src/lib.rs)."""
 
 from os import PathLike
-from typing import Any, Sequence, Union
+from typing import Any, Literal, Sequence, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -39,11 +39,16 @@ class Policy:
     def obs_keys(self) -> list[tuple[str, int]]:
         """The observation keys, in the order the obs vector concatenates them, with sizes."""
     def episode(
-        self, target: Target | None = None, seed: int = 0, sample: bool = True
+        self,
+        target: Target | None = None,
+        seed: int = 0,
+        sample: bool = True,
+        select: Literal["sample", "mode", "component-mean"] | None = None,
     ) -> "Episode":
         """A new episode conditioned on ``target`` (default ``"p95"``). With ``sample`` the
         actions are drawn with a generator seeded by ``seed``; without, the mode of the most
-        likely component is taken."""
+        likely component is taken. ``select`` names the rule instead (``dtpipe eval
+        --select``): ``"component-mean"`` draws a component by its weight and takes its mean."""
     def act_batch(
         self, episodes: Sequence["Episode"], obs: npt.NDArray[np.floating[Any]]
     ) -> npt.NDArray[np.float32]:
