@@ -789,6 +789,19 @@ fn measured_rate(plan: &Plan, run: &RunPlan) -> Result<Option<f64>> {
     Ok(Some(rates[rates.len() / 2]))
 }
 
+/// Env steps a collected demo takes (failed attempts aside): the mean demo length of dtpipe's
+/// scripted collections at seed 0 (Lift PH 36, MH 69; Can PH 130, MH 218: `num_samples` of the
+/// collected files); an MG rollout runs to its horizon.
+fn demo_steps(c: &crate::spec::CollectSpec) -> f64 {
+    match (c.task.as_str(), c.tier.as_str()) {
+        (_, "mg") => c.horizon.unwrap_or(150) as f64,
+        ("can", "ph") => 130.0,
+        ("can", _) => 218.0,
+        (_, "ph") => 36.0,
+        _ => 69.0,
+    }
+}
+
 /// The dry run: every stage, whether it is done, and the CPU time of what is left, from rates
 /// measured by this experiment's finished stages where there are any; with `only` (`--only`),
 /// of the named rows' runs and the data they need.
@@ -843,11 +856,7 @@ pub fn estimate(
                     .find(|d| d.tag == s.tag)
                     .and_then(|d| d.collect.as_ref());
                 let n = c.and_then(|c| c.episodes).unwrap_or(300) as f64;
-                let per = match c.map(|c| c.tier.as_str()) {
-                    Some("mg") => c.and_then(|c| c.horizon).unwrap_or(150) as f64,
-                    Some("ph") => 40.0,
-                    _ => 120.0,
-                };
+                let per = c.map_or(120.0, demo_steps);
                 let secs = n * per / 90.0;
                 total += secs;
                 lines.push(format!("todo  {:>6}  {}", minutes(secs), inv.display()));
