@@ -15,7 +15,8 @@ pub struct Args {
     policy: PathBuf,
     /// JSON: `{"episodes": [{"obs": [[…], …], "rewards": […], "target": "p95", "seed": 0,
     /// "sample": true}, …]}`; rewards[t] is what the action at step t earned (optional: zeros);
-    /// target, seed and sample are optional [default: "p95", 0, true].
+    /// target, seed and sample are optional [default: "p95", 0, true]; `"select": "RULE"`
+    /// (`dtpipe eval --select`'s names) chooses the rule instead of `sample`.
     #[arg(long)]
     input: PathBuf,
     /// Where to write `{"actions": [[[…], …], …]}` (one list per episode) [default: stdout].
