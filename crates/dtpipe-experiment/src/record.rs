@@ -443,6 +443,25 @@ seed = 2
         assert!(!md.contains("Machines the wall times"), "{md}");
     }
 
+    /// Under the `dones` signal every demo gets a bonus, so the data table's "successful"
+    /// column would read as if every MG rollout had succeeded; the table says what it counts.
+    #[test]
+    fn the_data_table_says_what_successful_counts_under_dones() {
+        let tmp = tempfile::tempdir().unwrap();
+        let base = plan(tmp.path(), 3);
+        let md_of = |p: &Plan| {
+            gather(p, &Timings::default(), &Recorded::none())
+                .unwrap()
+                .markdown(p, "dtpipe experiment t.toml")
+        };
+        assert!(!md_of(&base).contains("under `dones`"));
+        let mut e = base.experiment.clone();
+        e.preprocess
+            .insert("success-signal".into(), toml::Value::String("dones".into()));
+        let md = md_of(&Plan::new(e).unwrap());
+        assert!(md.contains("under `dones` that is every demo"), "{md}");
+    }
+
     /// The schedule column says how the learning rate moves, which sources are oversampled and
     /// whether the policy is a weight average, so rows that differ only there do not read alike.
     #[test]

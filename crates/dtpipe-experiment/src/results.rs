@@ -513,6 +513,13 @@ impl ExperimentResults {
                 s.tag, s.file, s.episodes, s.successful, s.steps
             ));
         }
+        if e.preprocess.get("success-signal").and_then(|v| v.as_str()) == Some("dones") {
+            md.push_str(
+                "\n**successful** counts the demos the success signal gives a bonus: under \
+                 `dones` that is every demo (each one's last step is flagged), not the ones that \
+                 succeeded, which the `dtpipe collect` line reports as it runs.\n",
+            );
+        }
         let ev = &e.eval;
         md.push_str(&format!(
             "\n## Results\n\n**ours**: success on {} fresh episodes per training seed (eval seed \
