@@ -60,7 +60,7 @@ pub struct Args {
     /// How an action is chosen from the head's distribution: `sample` draws from it (the
     /// default); `mode` takes the mean of the most likely component; `component-mean` draws a
     /// component by its weight and takes its mean (robomimic's GMM evaluation).
-    #[arg(long, value_name = "RULE", value_parser = parse_selection, conflicts_with_all = ["sample", "mode"])]
+    #[arg(long, value_name = "RULE", conflicts_with_all = ["sample", "mode"])]
     select: Option<ActionSelection>,
     /// Shorthand for --select sample.
     #[arg(long, conflicts_with = "mode")]
@@ -130,11 +130,6 @@ impl From<TaskArg> for Task {
             TaskArg::Can => Task::Can,
         }
     }
-}
-
-fn parse_selection(s: &str) -> Result<ActionSelection, String> {
-    s.parse()
-        .map_err(|e: dtpipe_runtime::RuntimeError| e.to_string())
 }
 
 /// `A:B` with A < B.

@@ -5,10 +5,11 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
+use dtpipe_runtime::ActionSelection;
 use serde_json::{Value, json};
 use sha2::{Digest, Sha256};
 
-use crate::spec::{Actions, DataSource, Experiment, Flags};
+use crate::spec::{DataSource, Experiment, Flags, actions_key};
 
 /// One `dtpipe` command line (the program itself is the caller's).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -189,7 +190,7 @@ pub struct EvalSettings {
     pub seed: u64,
     pub horizon: usize,
     pub target: Target,
-    pub actions: Actions,
+    pub actions: ActionSelection,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -472,7 +473,7 @@ impl Plan {
             "horizon": settings.horizon,
             "target": target,
         });
-        if let Some(actions) = settings.actions.key() {
+        if let Some(actions) = actions_key(settings.actions) {
             key["actions"] = json!(actions);
         }
         let key = key_of(&key);
@@ -497,8 +498,8 @@ impl Plan {
             Target::Sweep(s) => inv.flag("sweep-rtg", s),
         };
         let inv = match settings.actions {
-            Actions::Sample => inv,
-            other => inv.flag("select", other.selection()),
+            ActionSelection::Sample => inv,
+            other => inv.flag("select", other),
         };
         inv.path("report", &self.report_path(run, step, settings))
     }
@@ -741,8 +742,8 @@ mod tests {
         let run = &sample.runs[1];
         let mut paths = vec![sample.report_path(run, 20, &sample.final_settings())];
         for (actions, name) in [
-            (Actions::Mode, "mode"),
-            (Actions::ComponentMean, "component-mean"),
+            (ActionSelection::Mode, "mode"),
+            (ActionSelection::ComponentMean, "component-mean"),
         ] {
             let mut e = test_experiment("");
             e.eval.actions = actions;

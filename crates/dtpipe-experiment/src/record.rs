@@ -61,9 +61,9 @@ pub fn sweep_settings_json(plan: &Plan) -> Value {
     }
 }
 
-/// The action choice, as [`crate::spec::Actions::key`] keeps it.
+/// The action choice, as [`crate::spec::actions_key`] keeps it.
 fn with_actions(settings: &mut Value, plan: &Plan) {
-    if let Some(actions) = plan.experiment.eval.actions.key() {
+    if let Some(actions) = crate::spec::actions_key(plan.experiment.eval.actions) {
         settings["actions"] = serde_json::json!(actions);
     }
 }

@@ -534,7 +534,7 @@ impl ExperimentResults {
             ev.seed,
             ev.horizon,
             ev.target_rtg,
-            ev.actions.describe(),
+            crate::spec::describe_actions(ev.actions),
             e.curve.episodes,
             e.curve.seed,
             e.curve.every

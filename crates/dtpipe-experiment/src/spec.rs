@@ -122,50 +122,33 @@ pub struct EvalSpec {
     #[serde(default = "yes")]
     pub all_checkpoints: bool,
     /// How a GMM or Gaussian policy picks its action in every rollout of the experiment
-    /// (curve, final and sweep): `dtpipe eval --sample` or `--mode`.
-    #[serde(default)]
-    pub actions: Actions,
+    /// (curve, final and sweep): `dtpipe eval --select` with this name [default: sample].
+    #[serde(default, deserialize_with = "selection_by_name")]
+    pub actions: ActionSelection,
 }
 
-/// `dtpipe eval`'s action selection.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Actions {
-    /// Sample from the policy's distribution.
-    #[default]
-    Sample,
-    /// The mean of the most likely component.
-    Mode,
-    /// A component drawn by its weight, then its mean (robomimic's GMM evaluation).
-    ComponentMean,
+/// `[eval] actions`: a rule by the runtime's name for it (`dtpipe eval --select`).
+fn selection_by_name<'de, D: serde::Deserializer<'de>>(d: D) -> Result<ActionSelection, D::Error> {
+    let name = String::deserialize(d)?;
+    name.parse().map_err(serde::de::Error::custom)
 }
 
-impl Actions {
-    /// The runtime's rule, whose name `dtpipe eval --select` takes.
-    pub fn selection(self) -> ActionSelection {
-        match self {
-            Actions::Sample => ActionSelection::Sample,
-            Actions::Mode => ActionSelection::Mode,
-            Actions::ComponentMean => ActionSelection::ComponentMean,
-        }
+/// What report keys and record settings hold of the action rule: nothing for sampling, which is
+/// what every report and record made before the choice existed did.
+pub fn actions_key(actions: ActionSelection) -> Option<&'static str> {
+    match actions {
+        ActionSelection::Sample => None,
+        other => Some(other.name()),
     }
+}
 
-    /// What report keys and record settings hold of the choice: nothing for sampling, which is
-    /// what every report and record made before the choice existed did.
-    pub fn key(self) -> Option<&'static str> {
-        match self {
-            Actions::Sample => None,
-            other => Some(other.selection().name()),
-        }
-    }
-
-    pub fn describe(self) -> &'static str {
-        match self {
-            Actions::Sample => "actions sampled",
-            Actions::Mode => "actions: the mode of the most likely component",
-            Actions::ComponentMean => {
-                "actions: the mean of a component drawn by its weight (robomimic's GMM evaluation)"
-            }
+/// The rule as results.md names it.
+pub fn describe_actions(actions: ActionSelection) -> &'static str {
+    match actions {
+        ActionSelection::Sample => "actions sampled",
+        ActionSelection::Mode => "actions: the mode of the most likely component",
+        ActionSelection::ComponentMean => {
+            "actions: the mean of a component drawn by its weight (robomimic's GMM evaluation)"
         }
     }
 }
@@ -684,7 +667,7 @@ episodes = 5
         assert_eq!(mode.work_dir(), Path::new("out/experiments/tiny"));
         assert_eq!(mode.collect_dir(), Path::new("out/experiments/collect"));
         assert_eq!(mode.results_dir(), Path::new("results/tiny-mode"));
-        assert_eq!(mode.eval.actions, Actions::Mode);
+        assert_eq!(mode.eval.actions, ActionSelection::Mode);
         let next = write_and_load(
             dir.path(),
             "tiny-mode-longer.toml",
@@ -695,7 +678,7 @@ episodes = 5
             next.work_dir(),
             Path::new("out/experiments/tiny-mode-longer")
         );
-        assert_eq!(next.eval.actions, Actions::Mode);
+        assert_eq!(next.eval.actions, ActionSelection::Mode);
         let e = write_and_load(
             dir.path(),
             "both-dirs.toml",
