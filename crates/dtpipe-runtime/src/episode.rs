@@ -472,14 +472,10 @@ fn select(
         }
         HeadKind::Gmm => {
             let m = meta.modes;
-            let log_stds = match selection {
-                ActionSelection::Sample => Some(row("log_stds_last", m * a)?),
-                _ => None,
-            };
             squash(gmm_action(
                 &row("means_last", m * a)?,
+                &row("log_stds_last", m * a)?,
                 &row("logits_last", m)?,
-                log_stds.as_deref(),
                 selection,
                 rng,
             ))
@@ -492,11 +488,11 @@ fn select(
 }
 
 /// The pre-tanh action of a GMM with `logits.len()` components (`means` and `log_stds` are
-/// component-major); `log_stds` is needed only to sample.
+/// component-major).
 fn gmm_action(
     means: &[f64],
+    log_stds: &[f64],
     logits: &[f64],
-    log_stds: Option<&[f64]>,
     selection: ActionSelection,
     rng: &mut Rng,
 ) -> Vec<f64> {
@@ -508,9 +504,9 @@ fn gmm_action(
         }
     };
     let mean = &means[k * a..(k + 1) * a];
-    match (selection, log_stds) {
-        (ActionSelection::Sample, Some(log_stds)) => draw(mean, &log_stds[k * a..(k + 1) * a], rng),
-        _ => mean.to_vec(),
+    match selection {
+        ActionSelection::Sample => draw(mean, &log_stds[k * a..(k + 1) * a], rng),
+        ActionSelection::Mode | ActionSelection::ComponentMean => mean.to_vec(),
     }
 }
 
@@ -585,8 +581,8 @@ mod tests {
         for _ in 0..4000 {
             let u = gmm_action(
                 &MEANS,
+                &LOG_STDS,
                 &logits(),
-                None,
                 ActionSelection::ComponentMean,
                 &mut rng,
             );
@@ -606,15 +602,15 @@ mod tests {
             let (mut a, mut b) = (Rng::new(seed), Rng::new(seed));
             let sampled = gmm_action(
                 &MEANS,
+                &LOG_STDS,
                 &logits(),
-                Some(&LOG_STDS),
                 ActionSelection::Sample,
                 &mut a,
             );
             let mean = gmm_action(
                 &MEANS,
+                &LOG_STDS,
                 &logits(),
-                None,
                 ActionSelection::ComponentMean,
                 &mut b,
             );
@@ -628,10 +624,22 @@ mod tests {
     fn mode_takes_the_most_likely_component_whatever_the_draw() {
         let mut rng = Rng::new(0);
         for _ in 0..20 {
-            let u = gmm_action(&MEANS, &logits(), None, ActionSelection::Mode, &mut rng);
+            let u = gmm_action(
+                &MEANS,
+                &LOG_STDS,
+                &logits(),
+                ActionSelection::Mode,
+                &mut rng,
+            );
             assert_eq!(u, vec![1.0]);
         }
-        let u = gmm_action(&MEANS, &[2.0, 0.0], None, ActionSelection::Mode, &mut rng);
+        let u = gmm_action(
+            &MEANS,
+            &LOG_STDS,
+            &[2.0, 0.0],
+            ActionSelection::Mode,
+            &mut rng,
+        );
         assert_eq!(u, vec![-1.0]);
     }
 }
