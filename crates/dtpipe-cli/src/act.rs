@@ -99,13 +99,14 @@ pub fn run(args: Args) -> Result<()> {
                 .episode(EpisodeOptions {
                     target: target_of(&e.target)
                         .with_context(|| format!("{}: episode {i}", args.input.display()))?,
-                    selection: match &e.select {
-                        Some(rule) => rule
-                            .parse()
+                    selection: ActionSelection::from_options(
+                        e.select
+                            .as_deref()
+                            .map(str::parse)
+                            .transpose()
                             .with_context(|| format!("{}: episode {i}", args.input.display()))?,
-                        None if e.sample => ActionSelection::Sample,
-                        None => ActionSelection::Mode,
-                    },
+                        e.sample,
+                    ),
                     seed: e.seed,
                 })
                 .with_context(|| format!("{}: episode {i}", args.input.display()))?,

@@ -211,11 +211,7 @@ pub fn run(args: Args) -> Result<()> {
             };
             AgentSpec::Policy {
                 path: path.clone(),
-                selection: match (args.select, args.mode) {
-                    (Some(rule), _) => rule,
-                    (None, true) => ActionSelection::Mode,
-                    (None, false) => ActionSelection::Sample,
-                },
+                selection: ActionSelection::from_options(args.select, !args.mode),
                 targets,
                 env_source: args.env_source.clone(),
             }

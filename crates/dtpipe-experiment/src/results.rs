@@ -513,7 +513,12 @@ impl ExperimentResults {
                 s.tag, s.file, s.episodes, s.successful, s.steps
             ));
         }
-        if e.preprocess.get("success-signal").and_then(|v| v.as_str()) == Some("dones") {
+        // Parsed as dtpipe-core's enum, so the note follows the one definition of the signal.
+        let signal = e
+            .preprocess
+            .get("success-signal")
+            .and_then(|v| v.clone().try_into::<dtpipe_core::SuccessSignal>().ok());
+        if signal == Some(dtpipe_core::SuccessSignal::Dones) {
             md.push_str(
                 "\n**successful** counts the demos the success signal gives a bonus: under \
                  `dones` that is every demo (each one's last step is flagged), not the ones that \

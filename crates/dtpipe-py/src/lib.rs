@@ -219,9 +219,10 @@ impl Policy {
                             "select={rule:?} and sample=False: give one of them"
                         )));
                     }
-                    Some(rule) => rule.parse().map_err(to_py)?,
-                    None if sample => ActionSelection::Sample,
-                    None => ActionSelection::Mode,
+                    _ => ActionSelection::from_options(
+                        select.map(str::parse).transpose().map_err(to_py)?,
+                        sample,
+                    ),
                 },
                 seed,
             })

@@ -75,6 +75,18 @@ impl ActionSelection {
             ActionSelection::ComponentMean => "component-mean",
         }
     }
+
+    /// The rule an interface's options name: `select` when given, else the `sample` switch
+    /// (`true`: draw, `false`: the mode). `dtpipe act`, `dtpipe eval` and the wheel all resolve
+    /// their options here, so their shorthands cannot drift apart; refusing contradictory
+    /// options is each interface's job.
+    pub fn from_options(select: Option<ActionSelection>, sample: bool) -> ActionSelection {
+        match select {
+            Some(rule) => rule,
+            None if sample => ActionSelection::Sample,
+            None => ActionSelection::Mode,
+        }
+    }
 }
 
 impl std::fmt::Display for ActionSelection {
@@ -564,6 +576,24 @@ mod tests {
         assert!(
             err.contains("median") && err.contains("component-mean"),
             "{err}"
+        );
+    }
+
+    /// `select` wins over the shorthand; without it the switch picks sampling or the mode.
+    #[test]
+    fn options_resolve_select_first_then_the_sample_switch() {
+        for rule in ActionSelection::ALL {
+            for sample in [true, false] {
+                assert_eq!(ActionSelection::from_options(Some(rule), sample), rule);
+            }
+        }
+        assert_eq!(
+            ActionSelection::from_options(None, true),
+            ActionSelection::Sample
+        );
+        assert_eq!(
+            ActionSelection::from_options(None, false),
+            ActionSelection::Mode
         );
     }
 
