@@ -177,6 +177,11 @@ mod tests {
     use crate::spec::Experiment;
 
     fn plan(dir: &Path, eval_episodes: usize) -> Plan {
+        plan_with(dir, eval_episodes, "")
+    }
+
+    /// [`plan`] with `extra` TOML at its end.
+    fn plan_with(dir: &Path, eval_episodes: usize, extra: &str) -> Plan {
         let text = format!(
             r#"
 name = "t"
@@ -201,6 +206,7 @@ seed = 1
 [eval]
 episodes = {eval_episodes}
 seed = 2
+{extra}
 "#,
             work = dir.join("work").display(),
             results = dir.join("results").display(),
@@ -213,7 +219,13 @@ seed = 2
     /// The table of `plan` with its first run finished (as a results file records it).
     fn with_first_run_finished(plan: &Plan) -> ExperimentResults {
         let mut r = gather(plan, &Timings::default(), &Recorded::none()).unwrap();
-        let seed = &mut r.methods[0].seeds[0];
+        finish(plan, &mut r, 0);
+        r
+    }
+
+    /// Marks the `i`-th row's first run of `r` finished, as a results file records it.
+    fn finish(plan: &Plan, r: &mut ExperimentResults, i: usize) {
+        let seed = &mut r.methods[i].seeds[0];
         seed.trained = true;
         seed.curve = plan
             .curve_steps(&plan.runs[0])
@@ -232,7 +244,6 @@ seed = 2
                 mean_return: 1.0,
             })
             .into();
-        r
     }
 
     fn save(plan: &Plan, results: &ExperimentResults) {
@@ -258,6 +269,83 @@ seed = 2
         assert_eq!(table.methods[0].seeds[0], finished.methods[0].seeds[0]);
         assert_eq!(table.methods[0].selected, Some(Rate::new(2, 3)));
         assert!(!table.complete);
+    }
+
+    /// `--only` runs the sweep only once the table is whole and only if it names the swept
+    /// row; the runner and the dry run read the same [`sweep_stage`].
+    #[test]
+    fn only_skips_a_sweep_of_a_row_it_does_not_name() {
+        use crate::results::{SweepStage, estimate, sweep_stage};
+        let tmp = tempfile::tempdir().unwrap();
+        let p = plan_with(
+            tmp.path(),
+            3,
+            "[sweep]\ntargets = \"0:500:2\"\nepisodes = 1\n",
+        );
+        let names = |n: &[&str]| n.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        // Tables as a fresh checkout reads them back from a results file.
+        let read_back = |r: &ExperimentResults| {
+            save(&p, r);
+            gather(&p, &Timings::default(), &Recorded::load(&p).unwrap()).unwrap()
+        };
+        let bc_only = with_first_run_finished(&p);
+        assert!(matches!(
+            sweep_stage(&p, &read_back(&bc_only), &[]),
+            SweepStage::Waits
+        ));
+        let mut written = bc_only.clone();
+        finish(&p, &mut written, 1);
+        let whole = read_back(&written);
+        let dt = &p.runs[1];
+        assert!(dt.is_dt && !p.runs[0].is_dt);
+        assert!(
+            matches!(sweep_stage(&p, &whole, &[]), SweepStage::Due(r, 40) if r.name == dt.name)
+        );
+        assert!(matches!(
+            sweep_stage(&p, &whole, &names(&["DT-3"])),
+            SweepStage::Due(r, 40) if r.name == dt.name
+        ));
+        assert!(matches!(
+            sweep_stage(&p, &whole, &names(&["BC"])),
+            SweepStage::NotNamed(r) if r.name == dt.name
+        ));
+        // The dry run of a fresh checkout holding that record says the same.
+        save(&p, &written);
+        let recorded = Recorded::load(&p).unwrap();
+        let plan_of = |only: &[&str]| {
+            estimate(&p, &Timings::default(), &recorded, &names(only))
+                .unwrap()
+                .join("\n")
+        };
+        let all = plan_of(&[]);
+        assert!(
+            all.contains("sweep 2 targets × 1 episodes") && !all.contains("skipped"),
+            "{all}"
+        );
+        let bc = plan_of(&["BC"]);
+        assert!(
+            bc.contains("skipped       sweep of DT-3 (not named by --only)")
+                && !bc.contains("sweep 2 targets"),
+            "{bc}"
+        );
+        assert!(plan_of(&["DT-3"]).contains("sweep 2 targets"));
+        // A partial table: an `--only` sitting waits for the rest, a whole sitting sweeps after.
+        save(&p, &bc_only);
+        let recorded = Recorded::load(&p).unwrap();
+        let waits = estimate(&p, &Timings::default(), &recorded, &names(&["BC"]))
+            .unwrap()
+            .join("\n");
+        assert!(
+            waits.contains("skipped       sweep (rows not named"),
+            "{waits}"
+        );
+        let all = estimate(&p, &Timings::default(), &recorded, &[])
+            .unwrap()
+            .join("\n");
+        assert!(
+            all.contains("sweep 2 targets") && !all.contains("skipped"),
+            "{all}"
+        );
     }
 
     #[test]

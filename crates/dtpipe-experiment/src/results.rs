@@ -444,6 +444,44 @@ pub fn sweep_choice<'p>(plan: &'p Plan, results: &ExperimentResults) -> Option<(
     Some((run, step))
 }
 
+/// What the RTG sweep does in a sitting that runs the rows `only` names (`--only`; empty: every
+/// row). The runner and the dry run both ask here, so the plan they print is the work done.
+pub enum SweepStage<'p> {
+    /// The experiment has no sweep, or no DT row has a chosen checkpoint to sweep.
+    Absent,
+    /// Rows are still to run: the best DT of a partial table may not be the table's.
+    Waits,
+    /// The sweep's run is not one of the rows `--only` names: sweeping it is that row's work,
+    /// and may need data the named rows do not (Can's MG tier for a DT-3 sweep after
+    /// `--only "BC (PH only)"`).
+    NotNamed(&'p RunPlan),
+    /// The run and checkpoint step to sweep ([`sweep_choice`]).
+    Due(&'p RunPlan, u64),
+}
+
+/// The sweep's stage for the table `results` under `only` ([`SweepStage`]).
+pub fn sweep_stage<'p>(
+    plan: &'p Plan,
+    results: &ExperimentResults,
+    only: &[String],
+) -> SweepStage<'p> {
+    if plan.experiment.sweep.is_none() {
+        return SweepStage::Absent;
+    }
+    let every_row = results
+        .methods
+        .iter()
+        .all(|m| m.seeds.iter().all(|s| finished(plan, s)));
+    if !every_row {
+        return SweepStage::Waits;
+    }
+    match sweep_choice(plan, results) {
+        None => SweepStage::Absent,
+        Some((run, _)) if !crate::runner::named_by(only, run) => SweepStage::NotNamed(run),
+        Some((run, step)) => SweepStage::Due(run, step),
+    }
+}
+
 fn flag_text(flags: &serde_json::Value, key: &str) -> Option<String> {
     flags.get(key).map(|v| match v {
         serde_json::Value::String(s) => s.clone(),
@@ -980,39 +1018,48 @@ pub fn estimate(
             finals.saturating_sub(done_finals)
         ));
     }
-    let every_row = plan.runs.iter().all(selected);
-    if let Some(sweep) = e.sweep.as_ref().filter(|_| every_row) {
+    if let Some(sweep) = e.sweep.as_ref() {
         let n = sweep
             .targets
             .rsplit(':')
             .next()
             .and_then(|n| n.parse().ok())
             .unwrap_or(1);
+        let todo = format!("sweep {} targets × {} episodes", n, sweep.episodes);
         // Once the table is whole its sweep's run is known, and may be swept already.
-        let done = match (
-            sweep_choice(plan, &gather(plan, timings, recorded)?),
-            plan.sweep_settings(),
-        ) {
-            (Some((run, step)), Some(settings)) => {
-                read_report(&plan.report_path(run, step, &settings))?.is_some()
-                    || recorded.sweep(plan, run, step).is_some()
+        let done = match sweep_stage(plan, &gather(plan, timings, recorded)?, only) {
+            SweepStage::Absent => None,
+            SweepStage::Waits if plan.runs.iter().all(selected) => Some(false),
+            SweepStage::Waits => {
+                lines
+                    .push("skipped       sweep (rows not named by --only are still to run)".into());
+                None
             }
-            _ => false,
+            SweepStage::NotNamed(run) => {
+                lines.push(format!(
+                    "skipped       sweep of {} (not named by --only)",
+                    run.method
+                ));
+                None
+            }
+            SweepStage::Due(run, step) => Some(
+                plan.sweep_settings()
+                    .map(|settings| plan.report_path(run, step, &settings))
+                    .map(|path| read_report(&path))
+                    .transpose()?
+                    .flatten()
+                    .is_some()
+                    || recorded.sweep(plan, run, step).is_some(),
+            ),
         };
-        if done {
-            lines.push(format!(
-                "done          sweep {} targets × {} episodes",
-                n, sweep.episodes
-            ));
-        } else {
-            let secs = eval_secs(n * sweep.episodes);
-            total += secs;
-            lines.push(format!(
-                "      {:>6}  sweep {} targets × {} episodes",
-                minutes(secs),
-                n,
-                sweep.episodes
-            ));
+        match done {
+            Some(true) => lines.push(format!("done          {todo}")),
+            Some(false) => {
+                let secs = eval_secs(n * sweep.episodes);
+                total += secs;
+                lines.push(format!("      {:>6}  {todo}", minutes(secs)));
+            }
+            None => {}
         }
     }
     lines.push(format!(

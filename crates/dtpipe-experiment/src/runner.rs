@@ -612,16 +612,22 @@ impl Runner<'_> {
         }
         if let Some(sweep) = plan.sweep_settings() {
             let partial = results::gather(plan, &self.timings, self.recorded)?;
-            let every_row = partial
-                .methods
-                .iter()
-                .all(|m| m.seeds.iter().all(|s| results::finished(plan, s)));
-            if !self.only.is_empty() && !every_row {
-                // The best DT of a partial table may not be the table's: the sweep waits.
-                (self.log)("skipped  sweep (rows not named by --only are still to run)");
-                return Ok(true);
+            let stage = results::sweep_stage(plan, &partial, self.only);
+            match stage {
+                results::SweepStage::Waits => {
+                    (self.log)("skipped  sweep (rows not named by --only are still to run)");
+                    return Ok(true);
+                }
+                results::SweepStage::NotNamed(run) => {
+                    (self.log)(&format!(
+                        "skipped  sweep of {} (not named by --only)",
+                        run.method
+                    ));
+                    return Ok(true);
+                }
+                _ => {}
             }
-            if let Some((run, step)) = results::sweep_choice(plan, &partial) {
+            if let results::SweepStage::Due(run, step) = stage {
                 let live = read_report(&plan.report_path(run, step, &sweep))?.is_some();
                 if !live && self.recorded.sweep(plan, run, step).is_some() {
                     (self.log)(&format!(
