@@ -481,6 +481,18 @@ fn inspect_describes_files_and_datasets() {
     let text = dtpipe_ok(&["inspect", s(&mh)]);
     assert!(text.contains("demos      12"), "{text}");
     assert!(text.contains("better_operator_1"), "{text}");
+    // Each mask's line gives its demos' mean and longest length, from the file itself.
+    let file = RobomimicFile::open(&mh).unwrap();
+    let worse = &file.masks()["worse"];
+    let lens: Vec<usize> = worse.iter().map(|d| file.demo_len(d).unwrap()).collect();
+    let line = format!(
+        "{:<28} {} demos, length mean {:.1} / max {}",
+        "worse",
+        worse.len(),
+        lens.iter().sum::<usize>() as f64 / lens.len() as f64,
+        lens.iter().max().unwrap()
+    );
+    assert!(text.contains(&line), "{line}\n{text}");
     assert!(text.contains("successes  12 of 12"), "{text}");
     let out = tmp.path().join("ds");
     preprocess(&[&mh], &out, &["--context", "1,3"]);

@@ -143,9 +143,32 @@ fn inspect_hdf5(path: &std::path::Path) -> Result<()> {
             println!("    {key:<28} {dim}");
         }
     }
+    // Each mask's demo lengths: robomimic's MH masks are operators of different skill, and a
+    // tier whose demos run past the evaluation horizon cannot be imitated within it.
+    let len_of: std::collections::HashMap<&str, usize> = demos
+        .iter()
+        .map(String::as_str)
+        .zip(lens.iter().copied())
+        .collect();
     println!("  masks");
     for (key, names) in file.masks() {
-        println!("    {key:<28} {} demos", names.len());
+        let mask_lens = names
+            .iter()
+            .map(|n| len_of.get(n.as_str()).copied().ok_or(n))
+            .collect::<Result<Vec<_>, _>>();
+        match mask_lens {
+            Ok(l) if !l.is_empty() => println!(
+                "    {key:<28} {} demos, length mean {:.1} / max {}",
+                names.len(),
+                l.iter().sum::<usize>() as f64 / l.len() as f64,
+                l.iter().max().unwrap_or(&0)
+            ),
+            Ok(_) => println!("    {key:<28} 0 demos"),
+            Err(missing) => println!(
+                "    {key:<28} {} demos (names {missing}, which `data` does not hold)",
+                names.len()
+            ),
+        }
     }
     // Success and returns need the rewards: read them with no obs keys.
     let spec = RewardSpec::default();
