@@ -1018,7 +1018,7 @@ pub fn estimate(
             finals.saturating_sub(done_finals)
         ));
     }
-    if let Some(sweep) = e.sweep.as_ref() {
+    if let (Some(sweep), Some(settings)) = (e.sweep.as_ref(), plan.sweep_settings()) {
         let n = sweep
             .targets
             .rsplit(':')
@@ -1043,12 +1043,7 @@ pub fn estimate(
                 None
             }
             SweepStage::Due(run, step) => Some(
-                plan.sweep_settings()
-                    .map(|settings| plan.report_path(run, step, &settings))
-                    .map(|path| read_report(&path))
-                    .transpose()?
-                    .flatten()
-                    .is_some()
+                read_report(&plan.report_path(run, step, &settings))?.is_some()
                     || recorded.sweep(plan, run, step).is_some(),
             ),
         };
