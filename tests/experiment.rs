@@ -163,7 +163,37 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
         assert_eq!(m["selected"]["episodes"], 2, "{m:#}");
     }
     assert_eq!(a["sweep"]["rows"].as_array().unwrap().len(), 2, "{a:#}");
+    // Each source names its file's bytes, and each run the bytes it was trained on.
+    let mut hashes = serde_json::Map::new();
+    for source in a["sources"].as_array().unwrap() {
+        let tag = source["tag"].as_str().unwrap();
+        let file = std::fs::read_dir(straight.join("work/collect"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .find(|p| {
+                p.file_name()
+                    .unwrap()
+                    .to_str()
+                    .unwrap()
+                    .starts_with(&format!("{tag}-"))
+            })
+            .unwrap();
+        let sha = dtpipe_dataset::sha256_file(&file).unwrap();
+        assert_eq!(source["sha256"], sha, "{source:#}");
+        hashes.insert(tag.to_string(), Value::String(sha));
+    }
+    for m in methods {
+        assert_eq!(
+            m["seeds"][0]["data_sha256"],
+            Value::Object(hashes.clone()),
+            "{m:#}"
+        );
+    }
     let md = std::fs::read_to_string(straight.join("results/results.md")).unwrap();
+    assert!(
+        !md.contains("trained on other bytes") && !md.contains("is not recorded"),
+        "{md}"
+    );
     assert!(
         md.contains("| BC | 35% |") && md.contains("| DT-3 | 92% |"),
         "{md}"

@@ -511,7 +511,7 @@ seed = 2
         let md = r.markdown(&p, "dtpipe experiment t.toml");
         let run_row = |run: &str| {
             md.lines()
-                .find(|l| l.contains(&format!("`{run}`")))
+                .find(|l| l.starts_with('|') && l.contains(&format!("`{run}`")))
                 .unwrap()
                 .to_string()
         };

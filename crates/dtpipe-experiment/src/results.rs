@@ -87,6 +87,11 @@ pub struct SeedResult {
     pub earlier_sitting: bool,
     pub curve: Vec<CurvePoint>,
     pub finals: Vec<Evaluated>,
+    /// By source tag, the sha256 of each file the run's training data was made from, as the
+    /// dataset's manifest says: seeds trained on different machines are the same experiment
+    /// only if these agree. Empty in records made before dtpipe kept it.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub data_sha256: BTreeMap<String, String>,
 }
 
 impl SeedResult {
@@ -158,6 +163,10 @@ pub struct SourceResult {
     pub episodes: usize,
     pub successful: usize,
     pub steps: usize,
+    /// The file's sha256 (from the first dataset made of it); absent from records made
+    /// before dtpipe kept it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sha256: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -265,6 +274,7 @@ fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedRes
         }
     }
     let config = run.dir.join(dtpipe_core::run::CONFIG_FILE);
+    let data_sha256 = trained_on(plan, run, &config)?;
     let train_s = timings.get(&config).unwrap_or(0.0);
     machines.extend(timings.machines_of(&config));
     Ok((
@@ -277,12 +287,43 @@ fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedRes
             earlier_sitting: false,
             curve,
             finals,
+            data_sha256,
         },
         RunCost {
             wall: [train_s, eval_s],
             machines,
         },
     ))
+}
+
+/// The sha256 of each source file `run` was trained on, by tag: its dataset's inputs, when
+/// that manifest is the one the run's config names (a dataset made again since is another).
+/// Empty before the run starts.
+fn trained_on(plan: &Plan, run: &RunPlan, config: &Path) -> Result<BTreeMap<String, String>> {
+    if !config.exists() {
+        return Ok(BTreeMap::new());
+    }
+    let trained = dtpipe_core::RunConfig::load(&run.dir)
+        .with_context(|| format!("cannot read the run config of {}", run.dir.display()))?;
+    let dir = &plan.datasets[run.dataset].dir;
+    let manifest = dir.join(dtpipe_dataset::MANIFEST_FILE);
+    if !manifest.exists()
+        || dtpipe_dataset::sha256_file(&manifest)
+            .with_context(|| format!("cannot read {}", manifest.display()))?
+            != trained.data.manifest_sha256
+    {
+        return Ok(BTreeMap::new());
+    }
+    Ok(input_hashes(&dtpipe_dataset::Manifest::load(dir)?))
+}
+
+/// A dataset's input files' sha256s by source tag.
+fn input_hashes(manifest: &dtpipe_dataset::Manifest) -> BTreeMap<String, String> {
+    manifest
+        .inputs
+        .iter()
+        .map(|i| (i.tag.clone(), i.sha256.clone()))
+        .collect()
 }
 
 /// Whether a run's result holds everything the plan asks of it.
@@ -308,21 +349,25 @@ pub fn gather(plan: &Plan, timings: &Timings, recorded: &Recorded) -> Result<Exp
             d.tags.contains(&s.tag) && d.dir.join(dtpipe_dataset::MANIFEST_FILE).exists()
         });
         let counts = match manifest {
-            Some(d) => dtpipe_dataset::Manifest::load(&d.dir)?
-                .counts_per_source
-                .get(&s.tag)
-                .map(|c| (c.episodes, c.successful_episodes, c.steps)),
+            Some(d) => {
+                let m = dtpipe_dataset::Manifest::load(&d.dir)?;
+                let sha256 = input_hashes(&m).remove(&s.tag);
+                m.counts_per_source
+                    .get(&s.tag)
+                    .map(|c| (c.episodes, c.successful_episodes, c.steps, sha256))
+            }
             None => recorded
                 .source(&s.tag, &file)
-                .map(|r| (r.episodes, r.successful, r.steps)),
+                .map(|r| (r.episodes, r.successful, r.steps, r.sha256.clone())),
         };
-        if let Some((episodes, successful, steps)) = counts {
+        if let Some((episodes, successful, steps, sha256)) = counts {
             sources.push(SourceResult {
                 tag: s.tag.clone(),
                 file,
                 episodes,
                 successful,
                 steps,
+                sha256,
             });
         }
     }
@@ -497,7 +542,63 @@ fn minutes(s: f64) -> String {
     }
 }
 
+/// The first 12 hex digits, as the tables show a sha256.
+fn short_hash(sha256: &str) -> &str {
+    &sha256[..sha256.len().min(12)]
+}
+
 impl ExperimentResults {
+    /// What results.md says under the data table about the bytes each run was trained on:
+    /// runs whose files differ from the table's (seeds that are not the same experiment), and
+    /// runs recorded without their files' hashes (made by the same command lines, not checked).
+    pub fn data_notes(&self) -> Vec<String> {
+        let table: BTreeMap<&str, &str> = self
+            .sources
+            .iter()
+            .filter_map(|s| Some((s.tag.as_str(), s.sha256.as_deref()?)))
+            .collect();
+        let mut notes = Vec::new();
+        let mut unrecorded = Vec::new();
+        for seed in self.methods.iter().flat_map(|m| &m.seeds) {
+            if seed.data_sha256.is_empty() {
+                if seed.trained || seed.trained_to.is_some() {
+                    unrecorded.push(format!("`{}`", seed.run));
+                }
+                continue;
+            }
+            let differ: Vec<String> = seed
+                .data_sha256
+                .iter()
+                .filter_map(|(tag, sha)| {
+                    let here = table.get(tag.as_str())?;
+                    (here != sha).then(|| {
+                        format!(
+                            "{tag} {} (the table's: {})",
+                            short_hash(sha),
+                            short_hash(here)
+                        )
+                    })
+                })
+                .collect();
+            if !differ.is_empty() {
+                notes.push(format!(
+                    "**`{}` was trained on other bytes**: {}. Its numbers are not those of the \
+                     files above; collect them again or rerun it here.",
+                    seed.run,
+                    differ.join(", ")
+                ));
+            }
+        }
+        if !unrecorded.is_empty() {
+            notes.push(format!(
+                "The data of {} is not recorded (trained before dtpipe kept its files' sha256): \
+                 made by the same command lines, not checked to be the same bytes.",
+                unrecorded.join(", ")
+            ));
+        }
+        notes
+    }
+
     /// Every success rate results.md shows: each run's curve points and fresh-episode finals,
     /// each row's pooled numbers (curve points; the curve's choice, last, best validation) and
     /// the sweep's rows. What a document may quote from these results.
@@ -544,12 +645,20 @@ impl ExperimentResults {
                  the command to continue."
             }
         ));
-        md.push_str("## Data\n\n| source | made by | episodes | successful | steps |\n|---|---|---:|---:|---:|\n");
+        md.push_str("## Data\n\n| source | made by | episodes | successful | steps | sha256 |\n|---|---|---:|---:|---:|---|\n");
         for s in &self.sources {
             md.push_str(&format!(
-                "| {} | `{}` | {} | {} | {} |\n",
-                s.tag, s.file, s.episodes, s.successful, s.steps
+                "| {} | `{}` | {} | {} | {} | {} |\n",
+                s.tag,
+                s.file,
+                s.episodes,
+                s.successful,
+                s.steps,
+                s.sha256.as_deref().map_or("–", short_hash)
             ));
+        }
+        for note in self.data_notes() {
+            md.push_str(&format!("\n{note}\n"));
         }
         // Parsed as dtpipe-core's enum, so the note follows the one definition of the signal.
         let signal = e
@@ -1076,6 +1185,7 @@ mod tests {
             trained: true,
             trained_to: None,
             earlier_sitting: false,
+            data_sha256: BTreeMap::new(),
             curve: Vec::new(),
             finals: finals
                 .iter()
@@ -1122,5 +1232,64 @@ mod tests {
             alone.pooled_final("last").unwrap().text(),
             "70.5% (step 24000)"
         );
+    }
+
+    /// Seeds made on machines whose collected files differ are named under the data table;
+    /// seeds without hashes (older records) are listed as unchecked; agreeing seeds say nothing.
+    #[test]
+    fn seeds_trained_on_other_bytes_are_named() {
+        let hashes = |mg: &str| {
+            BTreeMap::from([
+                ("mg".to_string(), mg.to_string()),
+                ("ph".into(), "ab".repeat(32)),
+            ])
+        };
+        let mut same = seed(0, &[]);
+        same.data_sha256 = hashes(&"cd".repeat(32));
+        let mut other = seed(1, &[]);
+        other.data_sha256 = hashes(&"ef".repeat(32));
+        let older = seed(2, &[]);
+        let source = |tag: &str, sha: String| SourceResult {
+            tag: tag.into(),
+            file: format!("{tag}.hdf5"),
+            episodes: 1,
+            successful: 1,
+            steps: 1,
+            sha256: Some(sha),
+        };
+        let mut results = ExperimentResults {
+            name: "t".into(),
+            description: String::new(),
+            sources: vec![source("ph", "ab".repeat(32)), source("mg", "cd".repeat(32))],
+            curve: serde_json::Value::Null,
+            eval: serde_json::Value::Null,
+            methods: vec![MethodResult {
+                name: "DT-3".into(),
+                paper: None,
+                data: Vec::new(),
+                flags: serde_json::Value::Null,
+                seeds: vec![same.clone(), other, older],
+                selected: None,
+                selected_seeds: 0,
+            }],
+            sweep: None,
+            complete: false,
+            wall_s: BTreeMap::new(),
+            machines: BTreeMap::new(),
+        };
+        let notes = results.data_notes();
+        assert_eq!(notes.len(), 2, "{notes:?}");
+        assert!(notes[0].starts_with("**`dt-3-s1` was trained on other bytes**: mg efefefefefef (the table's: cdcdcdcdcdcd)"), "{}", notes[0]);
+        assert!(
+            notes[1].contains("The data of `dt-3-s2` is not recorded"),
+            "{}",
+            notes[1]
+        );
+        // A record read back keeps the hashes.
+        let text = serde_json::to_string(&results).unwrap();
+        let back: ExperimentResults = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, results);
+        results.methods[0].seeds = vec![same];
+        assert!(results.data_notes().is_empty());
     }
 }
