@@ -591,7 +591,7 @@ impl ExperimentResults {
         }
         if !unrecorded.is_empty() {
             notes.push(format!(
-                "The data of {} is not recorded (trained before dtpipe kept its files' sha256): \
+                "The data of {} is not recorded (trained before dtpipe kept the files' sha256s): \
                  made by the same command lines, not checked to be the same bytes.",
                 unrecorded.join(", ")
             ));
