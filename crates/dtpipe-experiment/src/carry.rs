@@ -329,9 +329,9 @@ pub fn restore(plan: &Plan, run: &RunPlan, timings: &mut Timings) -> Result<Opti
             dir.join(CARRY_FILE).display(),
             run.name,
             carry.step,
-            &carry.manifest_sha256[..12.min(carry.manifest_sha256.len())],
+            crate::results::short_hash(&carry.manifest_sha256),
             manifest.display(),
-            &sha[..12],
+            crate::results::short_hash(&sha),
             dir.display()
         );
     }

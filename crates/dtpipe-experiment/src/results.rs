@@ -231,7 +231,12 @@ fn val_loss_at(rows: &[MetricsRow], step: u64) -> Option<f64> {
         .next_back()
 }
 
-fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedResult, RunCost)> {
+fn seed_result(
+    plan: &Plan,
+    run: &RunPlan,
+    timings: &Timings,
+    datasets: &[Option<DatasetRead>],
+) -> Result<(SeedResult, RunCost)> {
     let state = train_state(run)?;
     let trained = state == TrainState::Done;
     let trained_to = match state {
@@ -274,7 +279,7 @@ fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedRes
         }
     }
     let config = run.dir.join(dtpipe_core::run::CONFIG_FILE);
-    let data_sha256 = trained_on(plan, run, &config)?;
+    let data_sha256 = trained_on(run, &config, datasets[run.dataset].as_ref())?;
     let train_s = timings.get(&config).unwrap_or(0.0);
     machines.extend(timings.machines_of(&config));
     Ok((
@@ -296,34 +301,57 @@ fn seed_result(plan: &Plan, run: &RunPlan, timings: &Timings) -> Result<(SeedRes
     ))
 }
 
+/// A dataset of the work directory as the table reads it: its manifest and that file's
+/// sha256 (what a run's config names). Read once per table, not once per run.
+struct DatasetRead {
+    manifest: dtpipe_dataset::Manifest,
+    sha256: String,
+}
+
+impl DatasetRead {
+    /// `None` when the dataset is not made (yet, or in this checkout).
+    fn of(dir: &Path) -> Result<Option<Self>> {
+        let path = dir.join(dtpipe_dataset::MANIFEST_FILE);
+        if !path.exists() {
+            return Ok(None);
+        }
+        let sha256 = dtpipe_dataset::sha256_file(&path)
+            .with_context(|| format!("cannot hash {}", path.display()))?;
+        Ok(Some(Self {
+            manifest: dtpipe_dataset::Manifest::load(dir)?,
+            sha256,
+        }))
+    }
+
+    /// The sha256 of the input file of source `tag`.
+    fn input_sha256(&self, tag: &str) -> Option<&str> {
+        let input = self.manifest.inputs.iter().find(|i| i.tag == tag)?;
+        Some(&input.sha256)
+    }
+}
+
 /// The sha256 of each source file `run` was trained on, by tag: its dataset's inputs, when
 /// that manifest is the one the run's config names (a dataset made again since is another).
 /// Empty before the run starts.
-fn trained_on(plan: &Plan, run: &RunPlan, config: &Path) -> Result<BTreeMap<String, String>> {
-    if !config.exists() {
+fn trained_on(
+    run: &RunPlan,
+    config: &Path,
+    dataset: Option<&DatasetRead>,
+) -> Result<BTreeMap<String, String>> {
+    let Some(dataset) = dataset.filter(|_| config.exists()) else {
         return Ok(BTreeMap::new());
-    }
+    };
     let trained = dtpipe_core::RunConfig::load(&run.dir)
         .with_context(|| format!("cannot read the run config of {}", run.dir.display()))?;
-    let dir = &plan.datasets[run.dataset].dir;
-    let manifest = dir.join(dtpipe_dataset::MANIFEST_FILE);
-    if !manifest.exists()
-        || dtpipe_dataset::sha256_file(&manifest)
-            .with_context(|| format!("cannot read {}", manifest.display()))?
-            != trained.data.manifest_sha256
-    {
+    if trained.data.manifest_sha256 != dataset.sha256 {
         return Ok(BTreeMap::new());
     }
-    Ok(input_hashes(&dtpipe_dataset::Manifest::load(dir)?))
-}
-
-/// A dataset's input files' sha256s by source tag.
-fn input_hashes(manifest: &dtpipe_dataset::Manifest) -> BTreeMap<String, String> {
-    manifest
+    Ok(dataset
+        .manifest
         .inputs
         .iter()
         .map(|i| (i.tag.clone(), i.sha256.clone()))
-        .collect()
+        .collect())
 }
 
 /// Whether a run's result holds everything the plan asks of it.
@@ -337,6 +365,11 @@ pub(crate) fn finished(plan: &Plan, seed: &SeedResult) -> bool {
 /// does not hold (a fresh checkout), from the record of an earlier results file.
 pub fn gather(plan: &Plan, timings: &Timings, recorded: &Recorded) -> Result<ExperimentResults> {
     let e = &plan.experiment;
+    let datasets = plan
+        .datasets
+        .iter()
+        .map(|d| DatasetRead::of(&d.dir))
+        .collect::<Result<Vec<_>>>()?;
     let mut sources = Vec::new();
     for s in &plan.sources {
         let file = s
@@ -345,17 +378,16 @@ pub fn gather(plan: &Plan, timings: &Timings, recorded: &Recorded) -> Result<Exp
             .map(|inv| inv.display())
             .unwrap_or_else(|| s.file.display().to_string());
         // The counts of the first dataset that holds the source.
-        let manifest = plan.datasets.iter().find(|d| {
-            d.tags.contains(&s.tag) && d.dir.join(dtpipe_dataset::MANIFEST_FILE).exists()
-        });
-        let counts = match manifest {
-            Some(d) => {
-                let m = dtpipe_dataset::Manifest::load(&d.dir)?;
-                let sha256 = input_hashes(&m).remove(&s.tag);
-                m.counts_per_source
-                    .get(&s.tag)
-                    .map(|c| (c.episodes, c.successful_episodes, c.steps, sha256))
-            }
+        let read = plan
+            .datasets
+            .iter()
+            .zip(&datasets)
+            .find_map(|(d, read)| read.as_ref().filter(|_| d.tags.contains(&s.tag)));
+        let counts = match read {
+            Some(d) => d.manifest.counts_per_source.get(&s.tag).map(|c| {
+                let sha256 = d.input_sha256(&s.tag).map(str::to_string);
+                (c.episodes, c.successful_episodes, c.steps, sha256)
+            }),
             None => recorded
                 .source(&s.tag, &file)
                 .map(|r| (r.episodes, r.successful, r.steps, r.sha256.clone())),
@@ -377,7 +409,7 @@ pub fn gather(plan: &Plan, timings: &Timings, recorded: &Recorded) -> Result<Exp
     for spec in &e.method {
         let mut row: Option<MethodResult> = None;
         for run in plan.runs.iter().filter(|r| r.method == spec.name) {
-            let (mut seed, mut cost) = seed_result(plan, run, timings)?;
+            let (mut seed, mut cost) = seed_result(plan, run, timings, &datasets)?;
             if !finished(plan, &seed) {
                 if let Some((record, recorded_cost)) = recorded.run(plan, run) {
                     (seed, cost) = (record.clone(), recorded_cost);
@@ -542,8 +574,8 @@ fn minutes(s: f64) -> String {
     }
 }
 
-/// The first 12 hex digits, as the tables show a sha256.
-fn short_hash(sha256: &str) -> &str {
+/// The first 12 hex digits, as tables and messages show a sha256.
+pub(crate) fn short_hash(sha256: &str) -> &str {
     &sha256[..sha256.len().min(12)]
 }
 
