@@ -1,6 +1,7 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
+use dtpipe_core::digest::short_hash;
 use dtpipe_core::{RewardSpec, percentiles_0_to_100};
 use dtpipe_dataset::{MANIFEST_FILE, Manifest};
 use dtpipe_robomimic::RobomimicFile;
@@ -73,7 +74,7 @@ fn inspect_run(path: &std::path::Path) -> Result<()> {
     println!(
         "  data       {} (manifest {}): {} training windows ({} episodes), {} held out ({} episodes)",
         c.data.dir,
-        &c.data.manifest_sha256[..12.min(c.data.manifest_sha256.len())],
+        short_hash(&c.data.manifest_sha256),
         c.data.train_windows,
         c.data.train_episodes,
         c.data.valid_windows,
@@ -113,6 +114,11 @@ fn inspect_run(path: &std::path::Path) -> Result<()> {
     Ok(())
 }
 
+/// The mean of demo lengths (0 for none).
+fn mean_len(lens: &[usize]) -> f64 {
+    lens.iter().sum::<usize>() as f64 / lens.len().max(1) as f64
+}
+
 fn inspect_hdf5(path: &std::path::Path) -> Result<()> {
     let file = RobomimicFile::open(path)?;
     let demos = file.demo_names();
@@ -133,7 +139,7 @@ fn inspect_hdf5(path: &std::path::Path) -> Result<()> {
         demos.len(),
         steps,
         lens.iter().min().unwrap_or(&0),
-        steps as f64 / lens.len().max(1) as f64,
+        mean_len(&lens),
         lens.iter().max().unwrap_or(&0),
         file.total().map_or("missing".into(), |t| t.to_string())
     );
@@ -160,7 +166,7 @@ fn inspect_hdf5(path: &std::path::Path) -> Result<()> {
             Ok(l) if !l.is_empty() => println!(
                 "    {key:<28} {} demos, length mean {:.1} / max {}",
                 names.len(),
-                l.iter().sum::<usize>() as f64 / l.len() as f64,
+                mean_len(&l),
                 l.iter().max().unwrap_or(&0)
             ),
             Ok(_) => println!("    {key:<28} 0 demos"),
@@ -207,7 +213,7 @@ fn inspect_dataset(dir: &std::path::Path) -> Result<()> {
                 .filter_key
                 .as_ref()
                 .map_or(String::new(), |k| format!(", mask {k}")),
-            &input.sha256[..12]
+            short_hash(&input.sha256)
         );
     }
     let keys: Vec<String> = m

@@ -2,7 +2,7 @@
 //!
 //! Episodes, reward shaping and returns-to-go, statistics, the token (`s_t ‖ a_{t−1} ‖ R̂_t` and
 //! its previous-action rule), the run config and checkpoint naming, the policy's metadata, and
-//! the machine a timing was measured on.
+//! the machine a timing was measured on, and the short form of the digests it records.
 //! The dataset builder and the runtime assemble tokens with the same function; the trainer
 //! writes the run config and the export and runtime read the same types; the reward an
 //! evaluation decrements is exactly the one the dataset was built with. `schemas/` documents
@@ -15,6 +15,7 @@
 
 pub mod atomic;
 pub mod config;
+pub mod digest;
 pub mod episode;
 pub mod error;
 pub mod machine;

@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
+use dtpipe_core::digest::short_hash;
 use rayon::prelude::*;
 
 use crate::hashing::sha256_file;
@@ -49,8 +50,8 @@ pub fn verify_shards(dir: &Path, shards: &[&Shard]) -> Result<Verified> {
                 "{}: sha256 {} is not the manifest's {}: the file changed after `dtpipe \
                  preprocess`; rerun it to rebuild the dataset",
                 path.display(),
-                &sha[..12],
-                &shard.sha256[..12.min(shard.sha256.len())]
+                short_hash(&sha),
+                short_hash(&shard.sha256)
             );
         }
         Ok(())

@@ -329,9 +329,9 @@ pub fn restore(plan: &Plan, run: &RunPlan, timings: &mut Timings) -> Result<Opti
             dir.join(CARRY_FILE).display(),
             run.name,
             carry.step,
-            crate::results::short_hash(&carry.manifest_sha256),
+            dtpipe_core::digest::short_hash(&carry.manifest_sha256),
             manifest.display(),
-            crate::results::short_hash(&sha),
+            dtpipe_core::digest::short_hash(&sha),
             dir.display()
         );
     }

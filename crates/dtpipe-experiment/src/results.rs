@@ -8,6 +8,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use dtpipe_core::digest::short_hash;
 use dtpipe_core::{MetricsRow, read_metrics};
 use dtpipe_eval::stats::{Z95, wilson_interval};
 use serde::{Deserialize, Serialize};
@@ -572,11 +573,6 @@ fn minutes(s: f64) -> String {
     } else {
         format!("{:.0} min", s / 60.0)
     }
-}
-
-/// The first 12 hex digits, as tables and messages show a sha256.
-pub(crate) fn short_hash(sha256: &str) -> &str {
-    &sha256[..sha256.len().min(12)]
 }
 
 impl ExperimentResults {

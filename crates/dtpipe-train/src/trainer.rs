@@ -6,6 +6,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
+use dtpipe_core::digest::short_hash;
 use dtpipe_core::percentiles_0_to_100;
 use dtpipe_dataset::{MANIFEST_FILE, Manifest, sha256_file};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -294,8 +295,8 @@ fn check_data_matches(
             "{}: its manifest (sha256 {}) is not the one this run was trained on ({}); resume \
              with the same dataset or start a new run",
             data.join(MANIFEST_FILE).display(),
-            &sha[..12.min(sha.len())],
-            &config.data.manifest_sha256[..12.min(config.data.manifest_sha256.len())]
+            short_hash(sha),
+            short_hash(&config.data.manifest_sha256)
         );
     }
     if config.data.token_dim != manifest.token_dim {
