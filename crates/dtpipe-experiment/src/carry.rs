@@ -20,6 +20,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail, ensure};
+use dtpipe_core::digest::short_hash;
 use dtpipe_core::run::{CONFIG_FILE, METRICS_FILE, MODEL_PREFIX};
 use dtpipe_core::{RunConfig, checkpoint_path, kept_checkpoint};
 use serde::{Deserialize, Serialize};
@@ -329,9 +330,9 @@ pub fn restore(plan: &Plan, run: &RunPlan, timings: &mut Timings) -> Result<Opti
             dir.join(CARRY_FILE).display(),
             run.name,
             carry.step,
-            dtpipe_core::digest::short_hash(&carry.manifest_sha256),
+            short_hash(&carry.manifest_sha256),
             manifest.display(),
-            dtpipe_core::digest::short_hash(&sha),
+            short_hash(&sha),
             dir.display()
         );
     }
