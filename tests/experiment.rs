@@ -505,4 +505,25 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
     assert_eq!(d["methods"][3]["flags"]["ema-decay"], 0.9, "{d:#}");
     assert_eq!(d["methods"][3]["selected"]["episodes"], 2, "{d:#}");
     assert_eq!(d["complete"], true);
+
+    // A whole table, one row named: the sweep belongs to the best DT, which `--only` did not
+    // name, so the sitting leaves it (and that row's data) alone, in its plan and its run.
+    let named = ["--only", "BC (PH only)"];
+    let plan = ok(experiment(&file)
+        .arg("--dry-run")
+        .args(named)
+        .output()
+        .unwrap());
+    assert!(
+        plan.contains("skipped       sweep of DT-3") && plan.contains("(not named by --only)"),
+        "{plan}"
+    );
+    let alone = ok(experiment(&file).args(named).output().unwrap());
+    assert!(
+        alone.contains("skipped  sweep of DT-3")
+            && alone.contains("(not named by --only)")
+            && !alone.contains("run      "),
+        "{alone}"
+    );
+    assert_eq!(results(&broken), d);
 }
