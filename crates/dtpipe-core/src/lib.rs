@@ -2,7 +2,8 @@
 //!
 //! Episodes, reward shaping and returns-to-go, statistics, the token (`s_t ‖ a_{t−1} ‖ R̂_t` and
 //! its previous-action rule), the run config and checkpoint naming, the policy's metadata, and
-//! the machine a timing was measured on, and the short form of the digests it records.
+//! the machine a timing was measured on, the short form of the digests it records, and the lock
+//! that keeps a run directory to one trainer.
 //! The dataset builder and the runtime assemble tokens with the same function; the trainer
 //! writes the run config and the export and runtime read the same types; the reward an
 //! evaluation decrements is exactly the one the dataset was built with. `schemas/` documents
@@ -18,6 +19,7 @@ pub mod config;
 pub mod digest;
 pub mod episode;
 pub mod error;
+pub mod lock;
 pub mod machine;
 pub mod policy;
 pub mod reward;
@@ -35,6 +37,7 @@ pub use config::{
 };
 pub use episode::Episode;
 pub use error::ContractError;
+pub use lock::{RunLock, lock_path};
 pub use policy::{
     INPUTS, POLICY_FORMAT, POLICY_FORMAT_OLDEST, POLICY_FORMAT_VERSION, PolicyMeta, PolicySchedule,
 };

@@ -348,6 +348,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
     let _turn = ONE_RUN_AT_A_TIME
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
+    // Another process training into the same directory (a second experiment file over the
+    // same runs, a second shell) would set it aside or interleave its checkpoints.
+    let _hold = dtpipe_core::RunLock::acquire(&opts.out)?;
     for stale in dtpipe_core::restore_stale_set_asides(&opts.out) {
         tracing::warn!(
             "{}: a replacement of it by a process no longer running never finished; the run it \

@@ -610,6 +610,33 @@ fn bad_data_and_config_are_refused() {
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 
+    // A run another trainer holds (its lock beside it) is neither set aside by --overwrite nor
+    // continued by --resume, and the refusal names the lock; once let go, it trains again.
+    let held = dtpipe_core::RunLock::acquire(&run).unwrap();
+    let before = weights(&run);
+    let mut overwriting = options(&data, run.clone(), Method::Dt, 3, 10);
+    overwriting.overwrite = true;
+    let mut resuming = options(&data, run.clone(), Method::Dt, 3, 20);
+    resuming.resume = true;
+    for opts in [&overwriting, &resuming] {
+        let e = error_of(opts);
+        assert!(
+            e.contains("is being trained by another process") && e.contains("run.lock"),
+            "{e}"
+        );
+        assert_eq!(
+            weights(&run),
+            before,
+            "a refused trainer changed the held run"
+        );
+    }
+    drop(held);
+    assert_eq!(train(&resuming).unwrap().step, 20);
+    assert!(
+        !dtpipe_core::lock_path(&run).exists(),
+        "the trainer left its lock file"
+    );
+
     // Resuming on another dataset (a different manifest) is refused.
     let other_dir = tmp.path().join("other");
     std::fs::create_dir_all(&other_dir).unwrap();
