@@ -6,7 +6,7 @@
 //! interrupted moment (its results directory only) continues the paused run from its carried
 //! state to the same results. Then the work directory goes (a fresh checkout): the committed
 //! results stand for the finished runs, and new rows collect only the data they need, one of
-//! them run alone with `--only`.
+//! them run alone with `--only`, and one left alone while another process holds its lock.
 
 mod common;
 
@@ -490,6 +490,28 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
     assert_eq!(c["sweep"], b["sweep"]);
     assert_eq!(c["methods"][2]["selected"]["episodes"], 2, "{c:#}");
     assert_eq!(c["complete"], false);
+
+    // A run another process is training (it holds the run's lock) is left to it: the runner
+    // says so, collects nothing for it, trains nothing and carries nothing of it.
+    let ema_run = grown
+        .split_whitespace()
+        .find(|w| w.starts_with("dt-3-ema-s0-"))
+        .expect("the averaged DT's run name")
+        .to_string();
+    let held = dtpipe_core::RunLock::acquire(&broken.join("work/runs").join(&ema_run)).unwrap();
+    let left = ok(experiment(&file).output().unwrap());
+    assert!(
+        left.contains(&format!(
+            "busy     {ema_run} is being trained by another process (pid {})",
+            std::process::id()
+        )) && left.contains("left     1 run(s) another process is training")
+            && !left.contains("run      "),
+        "{left}"
+    );
+    assert!(!broken.join("work/runs").join(&ema_run).exists());
+    assert!(!broken.join("results/carried").join(&ema_run).exists());
+    assert_eq!(results(&broken), c);
+    drop(held);
 
     // The rest: the averaged DT needs mg again (this work directory is the fresh one), not ph.
     let rest = ok(experiment(&file).output().unwrap());

@@ -7,11 +7,18 @@
 //! (`RUN.lock`: beside, not inside, because an overwrite renames the directory). The lock is the
 //! operating system's (`flock` on Unix), so it goes away with the process however that ends; the
 //! holder removes the file when it lets go, and a file left by a killed process is unlocked and
-//! taken over by the next trainer.
+//! taken over by the next trainer. [`RunLock::holder`] asks whether a run is being trained without
+//! taking it over, so a runner can leave that run alone and go on with others.
 
 use std::fs::{File, OpenOptions, TryLockError};
 use std::io::{self, Read, Seek, Write};
 use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// How long [`RunLock::acquire`] retries a held lock before refusing: long enough to outlast a
+/// [`RunLock::holder`] probe (which holds it shared for an instant), far shorter than any
+/// training.
+const PROBE_GRACE: Duration = Duration::from_millis(200);
 
 /// The lock file of the run directory `run`: `RUN.lock` beside it.
 pub fn lock_path(run: &Path) -> PathBuf {
@@ -38,22 +45,42 @@ impl Drop for RunLock {
     }
 }
 
-fn busy(run: &Path, path: &Path, file: &mut File) -> io::Error {
-    let mut holder = String::new();
-    let _ = file.read_to_string(&mut holder);
-    let holder = holder.trim();
-    let who = if holder.is_empty() {
-        "another process".to_string()
-    } else {
-        format!("another process (pid {holder})")
-    };
+/// Who holds a run's lock, as its holder wrote it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Holder {
+    /// The holder's process id; `None` when it has not written it yet.
+    pub pid: Option<u32>,
+    /// The lock file.
+    pub path: PathBuf,
+}
+
+impl std::fmt::Display for Holder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.pid {
+            Some(pid) => write!(f, "another process (pid {pid})"),
+            None => write!(f, "another process"),
+        }
+    }
+}
+
+fn read_holder(path: &Path, file: &mut File) -> Holder {
+    let mut text = String::new();
+    let _ = file.rewind();
+    let _ = file.read_to_string(&mut text);
+    Holder {
+        pid: text.trim().parse().ok(),
+        path: path.to_path_buf(),
+    }
+}
+
+fn busy(run: &Path, holder: &Holder) -> io::Error {
     io::Error::new(
         io::ErrorKind::WouldBlock,
         format!(
-            "{} is being trained by {who}, which holds {}; wait for it to finish or stop it \
+            "{} is being trained by {holder}, which holds {}; wait for it to finish or stop it \
              first",
             run.display(),
-            path.display()
+            holder.path.display()
         ),
     )
 }
@@ -80,6 +107,7 @@ impl RunLock {
         if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent)?;
         }
+        let started = std::time::Instant::now();
         loop {
             let mut file = OpenOptions::new()
                 .read(true)
@@ -89,7 +117,13 @@ impl RunLock {
                 .open(&path)?;
             match file.try_lock() {
                 Ok(()) => {}
-                Err(TryLockError::WouldBlock) => return Err(busy(run, &path, &mut file)),
+                Err(TryLockError::WouldBlock) if started.elapsed() < PROBE_GRACE => {
+                    std::thread::sleep(Duration::from_millis(10));
+                    continue;
+                }
+                Err(TryLockError::WouldBlock) => {
+                    return Err(busy(run, &read_holder(&path, &mut file)));
+                }
                 Err(TryLockError::Error(e)) => return Err(e),
             }
             // A holder that let go removed the file after this one opened it: the lock taken is
@@ -108,6 +142,25 @@ impl RunLock {
     /// The lock file held.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Whether another holder has `run` now, without taking it: `Some` names it while its lock
+    /// is held. Creates nothing; a lock file left by a killed process counts as free.
+    pub fn holder(run: &Path) -> io::Result<Option<Holder>> {
+        let path = lock_path(run);
+        let mut file = match File::open(&path) {
+            Ok(file) => file,
+            Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(e),
+        };
+        match file.try_lock_shared() {
+            Ok(()) => {
+                file.unlock()?;
+                Ok(None)
+            }
+            Err(TryLockError::WouldBlock) => Ok(Some(read_holder(&path, &mut file))),
+            Err(TryLockError::Error(e)) => Err(e),
+        }
     }
 }
 
@@ -153,6 +206,52 @@ mod tests {
         let after_a_kill = RunLock::acquire(&run).unwrap();
         assert_eq!(
             std::fs::read_to_string(after_a_kill.path()).unwrap(),
+            std::process::id().to_string()
+        );
+    }
+
+    #[test]
+    fn a_probe_names_the_holder_and_takes_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("runs").join("dt-3-s0");
+        assert_eq!(RunLock::holder(&run).unwrap(), None);
+        assert!(!dir.path().join("runs").exists(), "a probe creates nothing");
+        let held = RunLock::acquire(&run).unwrap();
+        let holder = RunLock::holder(&run).unwrap().expect("held");
+        assert_eq!(holder.pid, Some(std::process::id()));
+        assert_eq!(holder.path, lock_path(&run));
+        assert_eq!(
+            holder.to_string(),
+            format!("another process (pid {})", std::process::id())
+        );
+        // The probe left the holder its lock.
+        assert_eq!(
+            RunLock::acquire(&run).unwrap_err().kind(),
+            io::ErrorKind::WouldBlock
+        );
+        drop(held);
+        assert_eq!(RunLock::holder(&run).unwrap(), None);
+        // A killed holder's file holds no lock.
+        std::fs::write(lock_path(&run), "12345").unwrap();
+        assert_eq!(RunLock::holder(&run).unwrap(), None);
+    }
+
+    #[test]
+    fn a_trainer_starting_during_a_probe_is_not_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("dt-3-s0");
+        std::fs::write(lock_path(&run), "").unwrap();
+        // What a probe does, held far longer than a probe holds it.
+        let probe = File::open(lock_path(&run)).unwrap();
+        probe.try_lock_shared().unwrap();
+        let release = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(50));
+            probe.unlock().unwrap();
+        });
+        let lock = RunLock::acquire(&run).unwrap();
+        release.join().unwrap();
+        assert_eq!(
+            std::fs::read_to_string(lock.path()).unwrap(),
             std::process::id().to_string()
         );
     }

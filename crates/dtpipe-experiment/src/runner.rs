@@ -345,6 +345,8 @@ struct Runner<'a> {
     only: &'a [String],
     /// The command line for the results' header.
     command: &'a str,
+    /// Runs left alone because another process was training them.
+    busy: Vec<String>,
     log: &'a mut dyn FnMut(&str),
 }
 
@@ -356,6 +358,25 @@ pub fn named_by(only: &[String], run: &RunPlan) -> bool {
 impl Runner<'_> {
     fn selected(&self, run: &RunPlan) -> bool {
         named_by(self.only, run)
+    }
+
+    /// Whether another process is training `run` now (it holds the run's lock): such a run is
+    /// left to that process, said once, and the runner goes on with the others.
+    fn busy(&mut self, run: &RunPlan) -> Result<bool> {
+        let Some(holder) = dtpipe_core::RunLock::holder(&run.dir)
+            .with_context(|| format!("cannot check the lock of {}", run.dir.display()))?
+        else {
+            return Ok(false);
+        };
+        if !self.busy.contains(&run.name) {
+            (self.log)(&format!(
+                "busy     {} is being trained by {holder}, which holds {}: left to it",
+                run.name,
+                holder.path.display()
+            ));
+            self.busy.push(run.name.clone());
+        }
+        Ok(true)
     }
 
     /// Runs `invocation` unless `output` exists; `Ok(false)` when interrupted.
@@ -562,6 +583,9 @@ impl Runner<'_> {
                 ));
                 continue;
             }
+            if self.busy(run)? {
+                continue;
+            }
             if !self.dataset(run.dataset)? {
                 return Ok(false);
             }
@@ -635,6 +659,9 @@ impl Runner<'_> {
                         run.name,
                         self.recorded.describe()
                     ));
+                    return Ok(true);
+                }
+                if self.busy(run)? {
                     return Ok(true);
                 }
                 if train_state(run)? != TrainState::Done {
@@ -713,14 +740,20 @@ pub fn rename_legacy_runs(
 
 /// Brings the results directory's carries ([`carry`]) in line with the work directory: a run
 /// whose results are whole drops its carry; every other run that has trained (paused by this
-/// sitting, or by an earlier one in this work directory) has its state carried.
+/// sitting, or by an earlier one in this work directory) has its state carried, except the
+/// runs another process is training (`busy`), whose files are still being written: that
+/// process's runner carries them when it stops.
 fn sync_carries(
     plan: &Plan,
     results: &ExperimentResults,
     timings: &Timings,
+    busy: &[String],
     log: &mut dyn FnMut(&str),
 ) -> Result<()> {
     for run in &plan.runs {
+        if busy.contains(&run.name) {
+            continue;
+        }
         let seed = results
             .methods
             .iter()
@@ -839,12 +872,20 @@ pub fn run(
         executed: 0,
         only: &opts.only,
         command: &opts.command,
+        busy: Vec::new(),
         log,
     };
     let finished = runner.all()?;
+    if !runner.busy.is_empty() {
+        (runner.log)(&format!(
+            "left     {} run(s) another process is training ({}); rerun when it is done",
+            runner.busy.len(),
+            runner.busy.join(", ")
+        ));
+    }
     let results = results::gather(plan, &runner.timings, &recorded)?;
     results.write(plan, &plan.experiment.results_dir(), &opts.command)?;
-    sync_carries(plan, &results, &runner.timings, runner.log)?;
+    sync_carries(plan, &results, &runner.timings, &runner.busy, runner.log)?;
     Ok((
         if finished {
             Outcome::Complete
