@@ -471,6 +471,15 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
             && said.contains("BC (PH only)"),
         "{said}"
     );
+    // `--seed` narrows to training seeds; one no row trains is refused before anything runs.
+    let unknown = experiment(&file).args(["--seed", "3"]).output().unwrap();
+    let said = String::from_utf8_lossy(&unknown.stderr);
+    assert!(
+        !unknown.status.success()
+            && said
+                .contains("--seed 3: no row of the experiment trains that seed (their seeds: 0)"),
+        "{said}"
+    );
     let grown = ok(experiment(&file)
         .args(["--only", "BC (PH only)"])
         .output()

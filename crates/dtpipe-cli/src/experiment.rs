@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::{Context, Result, bail};
 use clap::Parser;
 use dtpipe_experiment::plan::Invocation;
-use dtpipe_experiment::runner::Outcome;
+use dtpipe_experiment::runner::{Outcome, Selection};
 use dtpipe_experiment::{Executor, Experiment, Plan, RunOptions};
 
 #[derive(clap::Args)]
@@ -33,6 +33,10 @@ pub struct Args {
     /// the table still shows every row's finished stages [default: every row, in file order].
     #[arg(long, value_name = "METHOD", conflicts_with = "report_only")]
     only: Vec<String>,
+    /// Run only the runs of these training seeds (repeatable), of every row or of the rows
+    /// `--only` names, e.g. `--only "DT-3" --seed 2` [default: every seed of each row].
+    #[arg(long, value_name = "SEED", conflicts_with = "report_only")]
+    seed: Vec<u64>,
     /// Work directory for stage outputs [default: the file's `work`, else
     /// out/experiments/<name>].
     #[arg(long)]
@@ -129,7 +133,10 @@ pub fn run(args: Args) -> Result<()> {
         dry_run: args.dry_run,
         report_only: args.report_only,
         ignore_recorded: args.ignore_recorded,
-        only: args.only.clone(),
+        only: Selection {
+            methods: args.only.clone(),
+            seeds: args.seed.clone(),
+        },
         command: format!("dtpipe experiment {}", args.file.display()),
     };
     let mut log = |line: &str| eprintln!("{line}");
@@ -161,10 +168,7 @@ pub fn run(args: Args) -> Result<()> {
                  experiment {}{}` to continue",
                 dir.join("results.md").display(),
                 args.file.display(),
-                args.only
-                    .iter()
-                    .map(|m| format!(" --only \"{m}\""))
-                    .collect::<String>()
+                opts.only.args()
             );
             std::process::exit(130);
         }

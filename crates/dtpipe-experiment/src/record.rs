@@ -282,7 +282,7 @@ seed = 2
             3,
             "[sweep]\ntargets = \"0:500:2\"\nepisodes = 1\n",
         );
-        let names = |n: &[&str]| n.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let names = |n: &[&str]| crate::runner::Selection::methods(n);
         // Tables as a fresh checkout reads them back from a results file.
         let read_back = |r: &ExperimentResults| {
             save(&p, r);
@@ -290,7 +290,7 @@ seed = 2
         };
         let bc_only = with_first_run_finished(&p);
         assert!(matches!(
-            sweep_stage(&p, &read_back(&bc_only), &[]),
+            sweep_stage(&p, &read_back(&bc_only), &names(&[])),
             SweepStage::Waits
         ));
         let mut written = bc_only.clone();
@@ -299,7 +299,7 @@ seed = 2
         let dt = &p.runs[1];
         assert!(dt.is_dt && !p.runs[0].is_dt);
         assert!(
-            matches!(sweep_stage(&p, &whole, &[]), SweepStage::Due(r, 40) if r.name == dt.name)
+            matches!(sweep_stage(&p, &whole, &names(&[])), SweepStage::Due(r, 40) if r.name == dt.name)
         );
         assert!(matches!(
             sweep_stage(&p, &whole, &names(&["DT-3"])),
@@ -336,10 +336,10 @@ seed = 2
             .unwrap()
             .join("\n");
         assert!(
-            waits.contains("skipped       sweep (rows not named"),
+            waits.contains("skipped       sweep (runs not named"),
             "{waits}"
         );
-        let all = estimate(&p, &Timings::default(), &recorded, &[])
+        let all = estimate(&p, &Timings::default(), &recorded, &names(&[]))
             .unwrap()
             .join("\n");
         assert!(

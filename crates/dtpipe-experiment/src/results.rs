@@ -541,7 +541,7 @@ pub enum SweepStage<'p> {
 pub fn sweep_stage<'p>(
     plan: &'p Plan,
     results: &ExperimentResults,
-    only: &[String],
+    only: &crate::runner::Selection,
 ) -> SweepStage<'p> {
     if plan.experiment.sweep.is_none() {
         return SweepStage::Absent;
@@ -555,7 +555,7 @@ pub fn sweep_stage<'p>(
     }
     match sweep_choice(plan, results) {
         None => SweepStage::Absent,
-        Some((run, _)) if !crate::runner::named_by(only, run) => SweepStage::NotNamed(run),
+        Some((run, _)) if !only.contains(run) => SweepStage::NotNamed(run),
         Some((run, step)) => SweepStage::Due(run, step),
     }
 }
@@ -996,12 +996,12 @@ pub fn estimate(
     plan: &Plan,
     timings: &Timings,
     recorded: &Recorded,
-    only: &[String],
+    only: &crate::runner::Selection,
 ) -> Result<Vec<String>> {
     let e = &plan.experiment;
     let mut lines = Vec::new();
     let mut total = 0.0;
-    let selected = |r: &RunPlan| crate::runner::named_by(only, r);
+    let selected = |r: &RunPlan| only.contains(r);
     // Data is needed only by runs the record does not hold.
     let pending: Vec<&RunPlan> = plan
         .runs
@@ -1033,8 +1033,9 @@ pub fn estimate(
     for s in &plan.sources {
         match &s.collect {
             Some(inv) if !s.file.exists() && !needed(&s.tag) => lines.push(format!(
-                "unneeded      {} (its runs are recorded or not named by --only)",
-                inv.display()
+                "unneeded      {} (its runs are recorded or not named by {})",
+                inv.display(),
+                only.flags()
             )),
             Some(inv) if !s.file.exists() => {
                 let c = e
@@ -1065,7 +1066,11 @@ pub fn estimate(
     let eval_secs = |episodes: usize| episodes as f64 * e.eval.horizon as f64 * 0.7 / env_rate;
     for run in &plan.runs {
         if !selected(run) {
-            lines.push(format!("skipped       {} (not named by --only)", run.name));
+            lines.push(format!(
+                "skipped       {} (not named by {})",
+                run.name,
+                only.flags()
+            ));
             continue;
         }
         if recorded.run(plan, run).is_some() {
@@ -1168,14 +1173,17 @@ pub fn estimate(
             SweepStage::Absent => None,
             SweepStage::Waits if plan.runs.iter().all(selected) => Some(false),
             SweepStage::Waits => {
-                lines
-                    .push("skipped       sweep (rows not named by --only are still to run)".into());
+                lines.push(format!(
+                    "skipped       sweep (runs not named by {} are still to run)",
+                    only.flags()
+                ));
                 None
             }
             SweepStage::NotNamed(run) => {
                 lines.push(format!(
-                    "skipped       sweep of {} (not named by --only)",
-                    run.method
+                    "skipped       sweep of {} (not named by {})",
+                    run.method,
+                    only.flags()
                 ));
                 None
             }

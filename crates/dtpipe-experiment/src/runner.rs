@@ -34,10 +34,104 @@ pub struct RunOptions {
     /// Do not take finished runs from the results directory's `results.json`: run every stage
     /// the work directory lacks, and replace the record.
     pub ignore_recorded: bool,
-    /// Run only the rows (methods) of these names; empty: every row ([`named_by`]).
-    pub only: Vec<String>,
+    /// The runs to run ([`Selection`]; the default: every run).
+    pub only: Selection,
     /// The command line that runs the experiment, for the results' header.
     pub command: String,
+}
+
+/// The runs one invocation runs: the rows (methods) `--only` names and the training seeds
+/// `--seed` names, each empty for all. The table still shows every run's finished stages.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Selection {
+    pub methods: Vec<String>,
+    pub seeds: Vec<u64>,
+}
+
+impl Selection {
+    /// The rows of these names, every seed.
+    pub fn methods<S: ToString>(names: &[S]) -> Selection {
+        Selection {
+            methods: names.iter().map(|n| n.to_string()).collect(),
+            seeds: Vec::new(),
+        }
+    }
+
+    /// Whether it names every run.
+    pub fn is_all(&self) -> bool {
+        self.methods.is_empty() && self.seeds.is_empty()
+    }
+
+    /// Whether `run` is one it names.
+    pub fn contains(&self, run: &RunPlan) -> bool {
+        (self.methods.is_empty() || self.methods.contains(&run.method))
+            && (self.seeds.is_empty() || self.seeds.contains(&run.seed))
+    }
+
+    /// The flags that narrow it, for what a sitting leaves out ("not named by --only").
+    pub fn flags(&self) -> &'static str {
+        match (self.methods.is_empty(), self.seeds.is_empty()) {
+            (false, false) => "--only/--seed",
+            (true, false) => "--seed",
+            _ => "--only",
+        }
+    }
+
+    /// The same selection as `dtpipe experiment` flags (` --only "DT-3" --seed 2`).
+    pub fn args(&self) -> String {
+        let only = self.methods.iter().map(|m| format!(" --only \"{m}\""));
+        let seeds = self.seeds.iter().map(|s| format!(" --seed {s}"));
+        only.chain(seeds).collect()
+    }
+
+    /// Refuses a name no row has, and a seed none of the named rows trains.
+    pub fn check(&self, plan: &Plan) -> Result<()> {
+        for name in &self.methods {
+            if !plan.experiment.method.iter().any(|m| &m.name == name) {
+                let names: Vec<&str> = plan
+                    .experiment
+                    .method
+                    .iter()
+                    .map(|m| m.name.as_str())
+                    .collect();
+                bail!(
+                    "--only `{name}`: the experiment has no such method (its methods: {})",
+                    names.join(", ")
+                );
+            }
+        }
+        let named = Selection {
+            methods: self.methods.clone(),
+            seeds: Vec::new(),
+        };
+        for seed in &self.seeds {
+            if !plan
+                .runs
+                .iter()
+                .any(|r| r.seed == *seed && named.contains(r))
+            {
+                let mut seeds: Vec<u64> = plan
+                    .runs
+                    .iter()
+                    .filter(|r| named.contains(r))
+                    .map(|r| r.seed)
+                    .collect();
+                seeds.sort_unstable();
+                seeds.dedup();
+                let seeds: Vec<String> = seeds.iter().map(|s| s.to_string()).collect();
+                bail!(
+                    "--seed {seed}: no {} trains that seed (their seeds: {})",
+                    if self.methods.is_empty() {
+                        "row of the experiment"
+                    } else {
+                        "row named by --only"
+                    },
+                    seeds.join(", ")
+                );
+            }
+        }
+        Ok(())
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -341,8 +435,8 @@ struct Runner<'a> {
     ready: BTreeSet<PathBuf>,
     /// Stages executed in this invocation.
     executed: usize,
-    /// The rows to run ([`RunOptions::only`]).
-    only: &'a [String],
+    /// The runs to run ([`RunOptions::only`]).
+    only: &'a Selection,
     /// The command line for the results' header.
     command: &'a str,
     /// Runs left alone because another process was training them.
@@ -350,14 +444,9 @@ struct Runner<'a> {
     log: &'a mut dyn FnMut(&str),
 }
 
-/// Whether `run` is one of the rows `only` names (`--only`; empty names every row).
-pub fn named_by(only: &[String], run: &RunPlan) -> bool {
-    only.is_empty() || only.contains(&run.method)
-}
-
 impl Runner<'_> {
     fn selected(&self, run: &RunPlan) -> bool {
-        named_by(self.only, run)
+        self.only.contains(run)
     }
 
     /// Whether another process is training `run` now (it holds the run's lock): such a run is
@@ -572,7 +661,11 @@ impl Runner<'_> {
                 run.seed
             ));
             if !self.selected(run) {
-                (self.log)(&format!("skipped  {} (not named by --only)", run.name));
+                (self.log)(&format!(
+                    "skipped  {} (not named by {})",
+                    run.name,
+                    self.only.flags()
+                ));
                 continue;
             }
             if self.recorded.run(plan, run).is_some() {
@@ -639,13 +732,17 @@ impl Runner<'_> {
             let stage = results::sweep_stage(plan, &partial, self.only);
             match stage {
                 results::SweepStage::Waits => {
-                    (self.log)("skipped  sweep (rows not named by --only are still to run)");
+                    (self.log)(&format!(
+                        "skipped  sweep (runs not named by {} are still to run)",
+                        self.only.flags()
+                    ));
                     return Ok(true);
                 }
                 results::SweepStage::NotNamed(run) => {
                     (self.log)(&format!(
-                        "skipped  sweep of {} (not named by --only)",
-                        run.method
+                        "skipped  sweep of {} (not named by {})",
+                        run.method,
+                        self.only.flags()
                     ));
                     return Ok(true);
                 }
@@ -785,20 +882,7 @@ pub fn run(
     opts: &RunOptions,
     log: &mut dyn FnMut(&str),
 ) -> Result<(Outcome, Option<ExperimentResults>)> {
-    for name in &opts.only {
-        if !plan.experiment.method.iter().any(|m| &m.name == name) {
-            let names: Vec<&str> = plan
-                .experiment
-                .method
-                .iter()
-                .map(|m| m.name.as_str())
-                .collect();
-            bail!(
-                "--only `{name}`: the experiment has no such method (its methods: {})",
-                names.join(", ")
-            );
-        }
-    }
+    opts.only.check(plan)?;
     std::fs::create_dir_all(&plan.work)
         .with_context(|| format!("cannot create {}", plan.work.display()))?;
     let mut timings = Timings::load(&plan.work)?;
@@ -899,6 +983,56 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_selection_names_rows_and_seeds_and_refuses_what_no_row_trains() {
+        let plan = Plan::new(crate::plan::test_experiment("")).unwrap();
+        let names = |sel: &Selection| -> Vec<(String, u64)> {
+            plan.runs
+                .iter()
+                .filter(|r| sel.contains(r))
+                .map(|r| (r.method.clone(), r.seed))
+                .collect()
+        };
+        let all = Selection::default();
+        assert!(all.is_all() && all.check(&plan).is_ok());
+        assert_eq!(names(&all).len(), plan.runs.len());
+        let dt = Selection::methods(&["DT-3"]);
+        assert_eq!(names(&dt), [("DT-3".into(), 0), ("DT-3".into(), 1)]);
+        let dt_1 = Selection {
+            methods: vec!["DT-3".into()],
+            seeds: vec![1],
+        };
+        assert!(dt_1.check(&plan).is_ok());
+        assert_eq!(names(&dt_1), [("DT-3".to_string(), 1)]);
+        assert_eq!(dt_1.flags(), "--only/--seed");
+        assert_eq!(dt_1.args(), " --only \"DT-3\" --seed 1");
+        // Seed 0 alone: every row's seed 0, DT-3's seed 1 left out.
+        let seed_0 = Selection {
+            methods: Vec::new(),
+            seeds: vec![0],
+        };
+        assert_eq!(names(&seed_0).len(), plan.runs.len() - 1);
+        assert_eq!(seed_0.flags(), "--seed");
+        // BC trains seed 0 only; DT-3 trains 1, so the experiment does, but not BC.
+        let bc_1 = Selection {
+            methods: vec!["BC".into()],
+            seeds: vec![1],
+        };
+        let err = bc_1.check(&plan).unwrap_err().to_string();
+        assert!(
+            err.contains("--seed 1: no row named by --only trains that seed (their seeds: 0)"),
+            "{err}"
+        );
+        let seed_7 = Selection {
+            methods: Vec::new(),
+            seeds: vec![7],
+        };
+        let err = seed_7.check(&plan).unwrap_err().to_string();
+        assert!(err.contains("--seed 7: no row of the experiment"), "{err}");
+        let err = Selection::methods(&["DT-4"]).check(&plan).unwrap_err();
+        assert!(err.to_string().contains("no such method"), "{err}");
+    }
 
     #[test]
     fn a_resumed_stage_adds_its_seconds_and_a_redone_one_replaces_them() {
