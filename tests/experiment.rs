@@ -508,6 +508,14 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
         .expect("the averaged DT's run name")
         .to_string();
     let held = dtpipe_core::RunLock::acquire(&broken.join("work/runs").join(&ema_run)).unwrap();
+    let plan = ok(experiment(&file).arg("--dry-run").output().unwrap());
+    assert!(
+        plan.contains(&format!(
+            "busy          {ema_run} (being trained by another process (pid {}); left to it)",
+            std::process::id()
+        )),
+        "{plan}"
+    );
     let left = ok(experiment(&file).output().unwrap());
     assert!(
         left.contains(&format!(

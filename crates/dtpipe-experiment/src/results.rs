@@ -1081,6 +1081,15 @@ pub fn estimate(
             ));
             continue;
         }
+        if let Some(holder) = dtpipe_core::RunLock::holder(&run.dir)
+            .with_context(|| format!("cannot check the lock of {}", run.dir.display()))?
+        {
+            lines.push(format!(
+                "busy          {} (being trained by {holder}; left to it)",
+                run.name
+            ));
+            continue;
+        }
         let batch = run
             .flags
             .get("batch")
