@@ -310,6 +310,31 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
         "{md}"
     );
 
+    // A run another `dtpipe experiment` holds (between its training segments, say) is left to
+    // it: here the paused BC, its carry moved away first, so that a sitting which carried the
+    // held run would show. The other runs go on.
+    let bc_dir = broken
+        .join("work/runs")
+        .join(carry_dir.file_name().unwrap());
+    let held = dtpipe_core::RunLock::acquire_as(&bc_dir, dtpipe_core::Role::Experiment).unwrap();
+    let kept = tmp.path().join("kept-carry");
+    std::fs::rename(&carry_dir, &kept).unwrap();
+    let beside = ok(experiment(&file).output().unwrap());
+    assert!(
+        beside.contains("busy     bc-s0-")
+            && beside.contains("is being worked on by a `dtpipe experiment` by another process")
+            && !beside.contains("train    bc-s0-")
+            && beside.contains("run      train    dt-3-s0-")
+            && beside.contains("skipped  sweep (it waits for the runs left to another process)")
+            && beside.contains("left     1 run(s) to the other process that holds them"),
+        "{beside}"
+    );
+    assert!(!carry_dir.exists(), "a held run was carried");
+    drop(held);
+    // (The emptied `carried/` went with the sitting's tidying.)
+    std::fs::create_dir_all(carry_dir.parent().unwrap()).unwrap();
+    std::fs::rename(&kept, &carry_dir).unwrap();
+
     let rerun = ok(experiment(&file).output().unwrap());
     assert!(
         rerun.contains("done     collect  ph")
@@ -513,7 +538,8 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
         plan.contains(&format!(
             "busy          {ema_run} (being trained by another process (pid {}); left to it)",
             std::process::id()
-        )),
+        )) && plan.contains("unneeded      dtpipe collect --task lift --tier mg")
+            && plan.contains("skipped       sweep (it waits for the runs left to another process)"),
         "{plan}"
     );
     let left = ok(experiment(&file).output().unwrap());
@@ -521,7 +547,8 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
         left.contains(&format!(
             "busy     {ema_run} is being trained by another process (pid {})",
             std::process::id()
-        )) && left.contains("left     1 run(s) another process is training")
+        )) && left.contains("left     1 run(s) to the other process that holds them")
+            && left.contains("skipped  sweep (it waits for the runs left to another process)")
             && !left.contains("run      "),
         "{left}"
     );

@@ -37,7 +37,7 @@ pub use config::{
 };
 pub use episode::Episode;
 pub use error::ContractError;
-pub use lock::{Holder, RunLock, lock_path};
+pub use lock::{Holder, Role, RunLock, lock_path, lock_path_of};
 pub use policy::{
     INPUTS, POLICY_FORMAT, POLICY_FORMAT_OLDEST, POLICY_FORMAT_VERSION, PolicyMeta, PolicySchedule,
 };

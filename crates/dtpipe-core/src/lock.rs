@@ -7,8 +7,12 @@
 //! (`RUN.lock`: beside, not inside, because an overwrite renames the directory). The lock is the
 //! operating system's (`flock` on Unix), so it goes away with the process however that ends; the
 //! holder removes the file when it lets go, and a file left by a killed process is unlocked and
-//! taken over by the next trainer. [`RunLock::holder`] asks whether a run is being trained without
-//! taking it over, so a runner can leave that run alone and go on with others.
+//! taken over by the next trainer. [`RunLock::holder`] asks whether a run is held without taking
+//! it over, so a runner can leave that run alone and go on with others.
+//!
+//! A trainer's hold covers one `dtpipe train`; an experiment runner trains a run in segments and
+//! evaluates between them, so it holds a second lock ([`Role::Experiment`], `RUN.experiment.lock`)
+//! for all of its work on the run, and another runner leaves a run held by either.
 
 use std::fs::{File, OpenOptions, TryLockError};
 use std::io::{self, Read, Seek, Write};
@@ -20,13 +24,43 @@ use std::time::Duration;
 /// training.
 const PROBE_GRACE: Duration = Duration::from_millis(200);
 
-/// The lock file of the run directory `run`: `RUN.lock` beside it.
+/// Who holds a run: the trainer writing it, or the experiment runner working on it (training,
+/// evaluating, carrying).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    Trainer,
+    Experiment,
+}
+
+impl Role {
+    fn suffix(self) -> &'static str {
+        match self {
+            Role::Trainer => ".lock",
+            Role::Experiment => ".experiment.lock",
+        }
+    }
+
+    /// What the holder is doing to the run, for messages ("being trained").
+    pub fn doing(self) -> &'static str {
+        match self {
+            Role::Trainer => "being trained",
+            Role::Experiment => "being worked on by a `dtpipe experiment`",
+        }
+    }
+}
+
+/// The trainer's lock file of the run directory `run`: `RUN.lock` beside it.
 pub fn lock_path(run: &Path) -> PathBuf {
+    lock_path_of(run, Role::Trainer)
+}
+
+/// The lock file of `run` for `role`: `RUN.lock` (trainer), `RUN.experiment.lock` (runner).
+pub fn lock_path_of(run: &Path, role: Role) -> PathBuf {
     let mut name = run
         .file_name()
         .map(|n| n.to_os_string())
         .unwrap_or_else(|| ".".into());
-    name.push(".lock");
+    name.push(role.suffix());
     run.with_file_name(name)
 }
 
@@ -52,6 +86,8 @@ pub struct Holder {
     pub pid: Option<u32>,
     /// The lock file.
     pub path: PathBuf,
+    /// Which of the run's locks it holds.
+    pub role: Role,
 }
 
 impl std::fmt::Display for Holder {
@@ -63,13 +99,14 @@ impl std::fmt::Display for Holder {
     }
 }
 
-fn read_holder(path: &Path, file: &mut File) -> Holder {
+fn read_holder(path: &Path, role: Role, file: &mut File) -> Holder {
     let mut text = String::new();
     let _ = file.rewind();
     let _ = file.read_to_string(&mut text);
     Holder {
         pid: text.trim().parse().ok(),
         path: path.to_path_buf(),
+        role,
     }
 }
 
@@ -77,9 +114,9 @@ fn busy(run: &Path, holder: &Holder) -> io::Error {
     io::Error::new(
         io::ErrorKind::WouldBlock,
         format!(
-            "{} is being trained by {holder}, which holds {}; wait for it to finish or stop it \
-             first",
+            "{} is {} by {holder}, which holds {}; wait for it to finish or stop it first",
             run.display(),
+            holder.role.doing(),
             holder.path.display()
         ),
     )
@@ -100,10 +137,15 @@ fn same_file(_file: &File, path: &Path) -> bool {
 }
 
 impl RunLock {
-    /// Takes the lock of `run` without waiting, or fails naming the lock file and the process
-    /// that holds it (its id is written into the file by the holder).
+    /// Takes the trainer's lock of `run` without waiting, or fails naming the lock file and the
+    /// process that holds it (its id is written into the file by the holder).
     pub fn acquire(run: &Path) -> io::Result<RunLock> {
-        let path = lock_path(run);
+        Self::acquire_as(run, Role::Trainer)
+    }
+
+    /// [`RunLock::acquire`] for `role`; a refusal is [`io::ErrorKind::WouldBlock`].
+    pub fn acquire_as(run: &Path, role: Role) -> io::Result<RunLock> {
+        let path = lock_path_of(run, role);
         if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent)?;
         }
@@ -122,7 +164,7 @@ impl RunLock {
                     continue;
                 }
                 Err(TryLockError::WouldBlock) => {
-                    return Err(busy(run, &read_holder(&path, &mut file)));
+                    return Err(busy(run, &read_holder(&path, role, &mut file)));
                 }
                 Err(TryLockError::Error(e)) => return Err(e),
             }
@@ -144,10 +186,10 @@ impl RunLock {
         &self.path
     }
 
-    /// Whether another holder has `run` now, without taking it: `Some` names it while its lock
-    /// is held. Creates nothing; a lock file left by a killed process counts as free.
-    pub fn holder(run: &Path) -> io::Result<Option<Holder>> {
-        let path = lock_path(run);
+    /// Whether another holder has the `role` lock of `run` now, without taking it: `Some` names
+    /// it while it is held. Creates nothing; a lock file left by a killed process counts as free.
+    pub fn holder(run: &Path, role: Role) -> io::Result<Option<Holder>> {
+        let path = lock_path_of(run, role);
         let mut file = match File::open(&path) {
             Ok(file) => file,
             Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(None),
@@ -158,7 +200,7 @@ impl RunLock {
                 file.unlock()?;
                 Ok(None)
             }
-            Err(TryLockError::WouldBlock) => Ok(Some(read_holder(&path, &mut file))),
+            Err(TryLockError::WouldBlock) => Ok(Some(read_holder(&path, role, &mut file))),
             Err(TryLockError::Error(e)) => Err(e),
         }
     }
@@ -214,10 +256,10 @@ mod tests {
     fn a_probe_names_the_holder_and_takes_nothing() {
         let dir = tempfile::tempdir().unwrap();
         let run = dir.path().join("runs").join("dt-3-s0");
-        assert_eq!(RunLock::holder(&run).unwrap(), None);
+        assert_eq!(RunLock::holder(&run, Role::Trainer).unwrap(), None);
         assert!(!dir.path().join("runs").exists(), "a probe creates nothing");
         let held = RunLock::acquire(&run).unwrap();
-        let holder = RunLock::holder(&run).unwrap().expect("held");
+        let holder = RunLock::holder(&run, Role::Trainer).unwrap().expect("held");
         assert_eq!(holder.pid, Some(std::process::id()));
         assert_eq!(holder.path, lock_path(&run));
         assert_eq!(
@@ -230,10 +272,10 @@ mod tests {
             io::ErrorKind::WouldBlock
         );
         drop(held);
-        assert_eq!(RunLock::holder(&run).unwrap(), None);
+        assert_eq!(RunLock::holder(&run, Role::Trainer).unwrap(), None);
         // A killed holder's file holds no lock.
         std::fs::write(lock_path(&run), "12345").unwrap();
-        assert_eq!(RunLock::holder(&run).unwrap(), None);
+        assert_eq!(RunLock::holder(&run, Role::Trainer).unwrap(), None);
     }
 
     #[test]
@@ -254,5 +296,29 @@ mod tests {
             std::fs::read_to_string(lock.path()).unwrap(),
             std::process::id().to_string()
         );
+    }
+
+    #[test]
+    fn a_runner_and_its_trainer_hold_the_two_locks_of_one_run() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("dt-3-s0");
+        let runner = RunLock::acquire_as(&run, Role::Experiment).unwrap();
+        assert_eq!(runner.path(), dir.path().join("dt-3-s0.experiment.lock"));
+        // Its own trainer is not refused; another runner is.
+        let trainer = RunLock::acquire(&run).unwrap();
+        let err = RunLock::acquire_as(&run, Role::Experiment).unwrap_err();
+        assert_eq!(err.kind(), io::ErrorKind::WouldBlock);
+        assert!(
+            err.to_string()
+                .contains("dt-3-s0 is being worked on by a `dtpipe experiment` by another process"),
+            "{err}"
+        );
+        let holder = RunLock::holder(&run, Role::Experiment).unwrap().unwrap();
+        assert_eq!(holder.role, Role::Experiment);
+        drop(trainer);
+        assert_eq!(RunLock::holder(&run, Role::Trainer).unwrap(), None);
+        assert!(RunLock::holder(&run, Role::Experiment).unwrap().is_some());
+        drop(runner);
+        assert_eq!(RunLock::holder(&run, Role::Experiment).unwrap(), None);
     }
 }

@@ -324,7 +324,7 @@ seed = 2
         );
         let bc = plan_of(&["BC"]);
         assert!(
-            bc.contains("skipped       sweep of DT-3 (not named by --only)")
+            bc.contains("skipped       sweep of DT-3 seed 0 (not named by --only)")
                 && !bc.contains("sweep 2 targets"),
             "{bc}"
         );

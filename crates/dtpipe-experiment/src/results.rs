@@ -1002,11 +1002,18 @@ pub fn estimate(
     let mut lines = Vec::new();
     let mut total = 0.0;
     let selected = |r: &RunPlan| only.contains(r);
+    // The runs another process holds now: a sitting leaves them, and the data only they need.
+    let mut busy = BTreeMap::new();
+    for run in plan.runs.iter().filter(|r| selected(r)) {
+        if let Some(holder) = crate::runner::holder_of(run)? {
+            busy.insert(run.name.clone(), holder);
+        }
+    }
     // Data is needed only by runs the record does not hold.
     let pending: Vec<&RunPlan> = plan
         .runs
         .iter()
-        .filter(|r| selected(r) && recorded.run(plan, r).is_none())
+        .filter(|r| selected(r) && recorded.run(plan, r).is_none() && !busy.contains_key(&r.name))
         .collect();
     let needed = |tag: &str| {
         pending
@@ -1081,12 +1088,11 @@ pub fn estimate(
             ));
             continue;
         }
-        if let Some(holder) = dtpipe_core::RunLock::holder(&run.dir)
-            .with_context(|| format!("cannot check the lock of {}", run.dir.display()))?
-        {
+        if let Some(holder) = busy.get(&run.name) {
             lines.push(format!(
-                "busy          {} (being trained by {holder}; left to it)",
-                run.name
+                "busy          {} ({} by {holder}; left to it)",
+                run.name,
+                holder.role.doing()
             ));
             continue;
         }
@@ -1180,6 +1186,12 @@ pub fn estimate(
         // Once the table is whole its sweep's run is known, and may be swept already.
         let done = match sweep_stage(plan, &gather(plan, timings, recorded)?, only) {
             SweepStage::Absent => None,
+            SweepStage::Waits if !busy.is_empty() => {
+                lines.push(
+                    "skipped       sweep (it waits for the runs left to another process)".into(),
+                );
+                None
+            }
             SweepStage::Waits if plan.runs.iter().all(selected) => Some(false),
             SweepStage::Waits => {
                 lines.push(format!(
@@ -1190,8 +1202,9 @@ pub fn estimate(
             }
             SweepStage::NotNamed(run) => {
                 lines.push(format!(
-                    "skipped       sweep of {} (not named by {})",
+                    "skipped       sweep of {} seed {} (not named by {})",
                     run.method,
+                    run.seed,
                     only.flags()
                 ));
                 None

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail, ensure};
-use dtpipe_core::{RunConfig, checkpoint_path, kept_checkpoint};
+use dtpipe_core::{Holder, Role, RunConfig, RunLock, checkpoint_path, kept_checkpoint};
 use dtpipe_eval::report::Report;
 
 use crate::carry;
@@ -134,6 +134,22 @@ impl Selection {
     }
 }
 
+/// Who holds `run` now, if another process does: a `dtpipe experiment` working on it first,
+/// else a `dtpipe train` of it ([`dtpipe_core::lock`]).
+pub fn holder_of(run: &RunPlan) -> Result<Option<Holder>> {
+    let experiment = RunLock::holder(&run.dir, Role::Experiment)
+        .with_context(|| format!("cannot check the locks of {}", run.dir.display()))?;
+    match experiment {
+        Some(h) => Ok(Some(h)),
+        None => trainer_of(run),
+    }
+}
+
+fn trainer_of(run: &RunPlan) -> Result<Option<Holder>> {
+    RunLock::holder(&run.dir, Role::Trainer)
+        .with_context(|| format!("cannot check the lock of {}", run.dir.display()))
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Outcome {
     Complete,
@@ -143,13 +159,23 @@ pub enum Outcome {
 
 /// Seconds each executed stage took, and which machines ran it, by its output path
 /// (`<work>/timings.json`), so that a table written in a later sitting still knows what earlier
-/// ones cost and where.
-#[derive(Debug, Default, Clone, PartialEq)]
+/// ones cost and where. Two runners may share a work directory (each on runs the other leaves
+/// alone), so a save writes only the entries this one changed over what the file holds then.
+#[derive(Debug, Default, Clone)]
 pub struct Timings {
     seconds: BTreeMap<String, f64>,
     /// The machines ([`crate::machine::this_machine`]) that ran some of each output's stage;
     /// [`crate::machine::NOT_RECORDED`] stands for seconds an older dtpipe recorded without one.
     machines: BTreeMap<String, BTreeSet<String>>,
+    /// The outputs whose entries this process changed (set, added to, or removed).
+    changed: BTreeSet<String>,
+}
+
+impl PartialEq for Timings {
+    /// The same entries (what is recorded, not what this process changed).
+    fn eq(&self, other: &Self) -> bool {
+        self.seconds == other.seconds && self.machines == other.machines
+    }
 }
 
 const TIMINGS_FORMAT: &str = "dtpipe-timings";
@@ -192,24 +218,54 @@ impl Timings {
                     "{}: format `{format}`, expected `{TIMINGS_FORMAT}`",
                     path.display()
                 );
-                Self { seconds, machines }
+                Self {
+                    seconds,
+                    machines,
+                    changed: BTreeSet::new(),
+                }
             }
             TimingsFile::Legacy(seconds) => Self {
                 seconds,
                 machines: BTreeMap::new(),
+                changed: BTreeSet::new(),
             },
         })
     }
 
-    fn save(&self, work: &Path) -> Result<()> {
+    /// Writes this process's changes over the file as it is now (another runner's entries
+    /// stay, and are read in), under a lock on the file so two saves do not interleave.
+    fn save(&mut self, work: &Path) -> Result<()> {
+        let path = Self::path(work);
+        let guard = work.join("timings.json.lock");
+        let lock = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&guard)
+            .with_context(|| format!("cannot open {}", guard.display()))?;
+        lock.lock()
+            .with_context(|| format!("cannot lock {}", guard.display()))?;
+        let mut merged = Self::load(work)?;
+        for key in &self.changed {
+            match self.seconds.get(key) {
+                Some(v) => merged.seconds.insert(key.clone(), *v),
+                None => merged.seconds.remove(key),
+            };
+            match self.machines.get(key) {
+                Some(m) => merged.machines.insert(key.clone(), m.clone()),
+                None => merged.machines.remove(key),
+            };
+        }
+        self.seconds = merged.seconds;
+        self.machines = merged.machines;
         let file = TimingsFile::Current {
             format: TIMINGS_FORMAT.into(),
             seconds: self.seconds.clone(),
             machines: self.machines.clone(),
         };
         let text = serde_json::to_string_pretty(&file)?;
-        dtpipe_core::write_atomic(&Self::path(work), text.as_bytes())
-            .with_context(|| format!("cannot write {}", Self::path(work).display()))
+        dtpipe_core::write_atomic(&path, text.as_bytes())
+            .with_context(|| format!("cannot write {}", path.display()))
     }
 
     pub fn get(&self, output: &Path) -> Option<f64> {
@@ -243,8 +299,9 @@ impl Timings {
         if !self.seconds.contains_key(&key) {
             self.seconds.insert(key.clone(), seconds);
             if !machines.is_empty() {
-                self.machines.insert(key, machines);
+                self.machines.insert(key.clone(), machines);
             }
+            self.changed.insert(key);
         }
     }
 
@@ -263,7 +320,9 @@ impl Timings {
             let had = self.machines_of(Path::new(&new));
             *self.seconds.entry(new.clone()).or_default() += v;
             self.machines
-                .insert(new, had.into_iter().chain(machines).collect());
+                .insert(new.clone(), had.into_iter().chain(machines).collect());
+            self.changed.insert(old);
+            self.changed.insert(new);
         }
     }
 
@@ -274,7 +333,8 @@ impl Timings {
         machines.insert(crate::machine::this_machine().to_string());
         let key = output.display().to_string();
         *self.seconds.entry(key.clone()).or_default() += seconds;
-        self.machines.insert(key, machines);
+        self.machines.insert(key.clone(), machines);
+        self.changed.insert(key);
     }
 
     /// What the stage that wrote `output` cost: a continued stage (a resumed training) adds to
@@ -449,23 +509,39 @@ impl Runner<'_> {
         self.only.contains(run)
     }
 
-    /// Whether another process is training `run` now (it holds the run's lock): such a run is
-    /// left to that process, said once, and the runner goes on with the others.
-    fn busy(&mut self, run: &RunPlan) -> Result<bool> {
-        let Some(holder) = dtpipe_core::RunLock::holder(&run.dir)
-            .with_context(|| format!("cannot check the lock of {}", run.dir.display()))?
-        else {
-            return Ok(false);
+    /// Takes `run` for this sitting's work on it (training, evaluating), held until the guard
+    /// drops; `None` when another process holds it (another `dtpipe experiment` working on it,
+    /// or a `dtpipe train` of it): that run is left to the other process, said once, and the
+    /// runner goes on with the others.
+    fn claim(&mut self, run: &RunPlan) -> Result<Option<RunLock>> {
+        let holder = match RunLock::acquire_as(&run.dir, Role::Experiment) {
+            Ok(lock) => match trainer_of(run)? {
+                None => return Ok(Some(lock)),
+                Some(trainer) => trainer,
+            },
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                holder_of(run)?.unwrap_or(Holder {
+                    pid: None,
+                    path: dtpipe_core::lock_path_of(&run.dir, Role::Experiment),
+                    role: Role::Experiment,
+                })
+            }
+            Err(e) => {
+                return Err(e).with_context(|| {
+                    format!("cannot take the experiment lock of {}", run.dir.display())
+                });
+            }
         };
         if !self.busy.contains(&run.name) {
             (self.log)(&format!(
-                "busy     {} is being trained by {holder}, which holds {}: left to it",
+                "busy     {} is {} by {holder}, which holds {}: left to it",
                 run.name,
+                holder.role.doing(),
                 holder.path.display()
             ));
             self.busy.push(run.name.clone());
         }
-        Ok(true)
+        Ok(None)
     }
 
     /// Runs `invocation` unless `output` exists; `Ok(false)` when interrupted.
@@ -676,9 +752,10 @@ impl Runner<'_> {
                 ));
                 continue;
             }
-            if self.busy(run)? {
+            // Held to the end of this run's work, evaluations included.
+            let Some(_claim) = self.claim(run)? else {
                 continue;
-            }
+            };
             if !self.dataset(run.dataset)? {
                 return Ok(false);
             }
@@ -731,6 +808,10 @@ impl Runner<'_> {
             let partial = results::gather(plan, &self.timings, self.recorded)?;
             let stage = results::sweep_stage(plan, &partial, self.only);
             match stage {
+                results::SweepStage::Waits if !self.busy.is_empty() => {
+                    (self.log)("skipped  sweep (it waits for the runs left to another process)");
+                    return Ok(true);
+                }
                 results::SweepStage::Waits => {
                     (self.log)(&format!(
                         "skipped  sweep (runs not named by {} are still to run)",
@@ -740,8 +821,9 @@ impl Runner<'_> {
                 }
                 results::SweepStage::NotNamed(run) => {
                     (self.log)(&format!(
-                        "skipped  sweep of {} (not named by {})",
+                        "skipped  sweep of {} seed {} (not named by {})",
                         run.method,
+                        run.seed,
                         self.only.flags()
                     ));
                     return Ok(true);
@@ -758,9 +840,9 @@ impl Runner<'_> {
                     ));
                     return Ok(true);
                 }
-                if self.busy(run)? {
+                let Some(_claim) = self.claim(run)? else {
                     return Ok(true);
-                }
+                };
                 if train_state(run)? != TrainState::Done {
                     // Its record stands for the table, but the sweep needs its checkpoint.
                     (self.log)(&format!(
@@ -837,18 +919,17 @@ pub fn rename_legacy_runs(
 
 /// Brings the results directory's carries ([`carry`]) in line with the work directory: a run
 /// whose results are whole drops its carry; every other run that has trained (paused by this
-/// sitting, or by an earlier one in this work directory) has its state carried, except the
-/// runs another process is training (`busy`), whose files are still being written: that
-/// process's runner carries them when it stops.
+/// sitting, or by an earlier one in this work directory) has its state carried, except a run
+/// another process holds now ([`holder_of`]), whose files may still be being written: its own
+/// runner carries it when it stops.
 fn sync_carries(
     plan: &Plan,
     results: &ExperimentResults,
     timings: &Timings,
-    busy: &[String],
     log: &mut dyn FnMut(&str),
 ) -> Result<()> {
     for run in &plan.runs {
-        if busy.contains(&run.name) {
+        if holder_of(run)?.is_some() {
             continue;
         }
         let seed = results
@@ -962,14 +1043,17 @@ pub fn run(
     let finished = runner.all()?;
     if !runner.busy.is_empty() {
         (runner.log)(&format!(
-            "left     {} run(s) another process is training ({}); rerun when it is done",
+            "left     {} run(s) to the other process that holds them ({}); rerun `{}{}` once it \
+             is done",
             runner.busy.len(),
-            runner.busy.join(", ")
+            runner.busy.join(", "),
+            opts.command,
+            opts.only.args()
         ));
     }
     let results = results::gather(plan, &runner.timings, &recorded)?;
     results.write(plan, &plan.experiment.results_dir(), &opts.command)?;
-    sync_carries(plan, &results, &runner.timings, &runner.busy, runner.log)?;
+    sync_carries(plan, &results, &runner.timings, runner.log)?;
     Ok((
         if finished {
             Outcome::Complete
@@ -1032,6 +1116,34 @@ mod tests {
         assert!(err.contains("--seed 7: no row of the experiment"), "{err}");
         let err = Selection::methods(&["DT-4"]).check(&plan).unwrap_err();
         assert!(err.to_string().contains("no such method"), "{err}");
+    }
+
+    #[test]
+    fn two_runners_saving_one_work_directory_keep_each_others_timings() {
+        let dir = tempfile::tempdir().unwrap();
+        let work = dir.path();
+        let mut first = Timings::default();
+        let shared = work.join("collect/ph.hdf5");
+        first.record(&shared, 60.0, Work::FromTheStart);
+        first.save(work).unwrap();
+        // Two runners start from that file, each trains its own run, saving in turn.
+        let mut a = Timings::load(work).unwrap();
+        let mut b = Timings::load(work).unwrap();
+        let run_a = work.join("runs/dt-3-s0-x/config.json");
+        let run_b = work.join("runs/dt-3-s1-y/config.json");
+        a.record(&run_a, 10.0, Work::FromTheStart);
+        a.save(work).unwrap();
+        b.record(&run_b, 20.0, Work::FromTheStart);
+        b.save(work).unwrap();
+        a.record(&run_a, 5.0, Work::Continues);
+        a.save(work).unwrap();
+        let saved = Timings::load(work).unwrap();
+        assert_eq!(saved.get(&shared), Some(60.0));
+        assert_eq!(saved.get(&run_a), Some(15.0));
+        assert_eq!(saved.get(&run_b), Some(20.0), "a's save kept b's entry");
+        // Each also reads the other's entries in when it saves, for its own table.
+        assert_eq!(a.get(&run_b), Some(20.0));
+        assert!(!a.machines_of(&run_b).is_empty());
     }
 
     #[test]
