@@ -630,6 +630,18 @@ impl Runner<'_> {
             return Ok(true);
         }
         let policy = self.plan.policy_path(run, step);
+        let weights = checkpoint_path(&run.dir, checkpoint);
+        if !policy.exists() && train_state(run)? == TrainState::Done && !weights.exists() {
+            bail!(
+                "{what}: its checkpoint {} is not there. A run restored from a carry has only the \
+                 checkpoints the carry held (its last, and those its final evaluations export), \
+                 so a rollout of another checkpoint, such as another action rule's learning \
+                 curve, needs the sitting that trained the run, or the run trained again from \
+                 the start (move {} away)",
+                weights.display(),
+                run.dir.display()
+            );
+        }
         let export = self.plan.export(run, step, checkpoint);
         if !self.stage(
             &format!("export   {} step {step}", run.name),
