@@ -15,9 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::plan::{Plan, RunPlan};
 use crate::record::{Recorded, settings_json, sweep_settings_json};
-use crate::runner::{
-    Timings, TrainState, curve_points, final_checkpoints, read_report, train_state,
-};
+use crate::runner::{Timings, TrainState, final_checkpoints, read_report, train_state};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Rate {
@@ -87,6 +85,10 @@ pub struct SeedResult {
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub earlier_sitting: bool,
     pub curve: Vec<CurvePoint>,
+    /// Curve steps whose checkpoint this run no longer has and that were never rolled out
+    /// under these settings ([`crate::runner::not_kept`]): the curve chose among the others.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub not_kept: Vec<u64>,
     pub finals: Vec<Evaluated>,
     /// By source tag, the sha256 of each file the run's training data was made from, as the
     /// dataset's manifest says: seeds trained on different machines are the same experiment
@@ -249,7 +251,8 @@ fn seed_result(
     let mut machines = BTreeSet::new();
     let curve_settings = plan.curve_settings();
     let mut curve = Vec::new();
-    for (step, r) in curve_points(plan, run)? {
+    let (points, not_kept) = crate::runner::curve(plan, run)?;
+    for (step, r) in points {
         if let Some((successes, finished)) = r {
             curve.push(CurvePoint {
                 step,
@@ -292,6 +295,7 @@ fn seed_result(
             trained_to,
             earlier_sitting: false,
             curve,
+            not_kept,
             finals,
             data_sha256,
         },
@@ -857,7 +861,14 @@ impl ExperimentResults {
         let steps: std::collections::BTreeSet<u64> = self
             .methods
             .iter()
-            .flat_map(|m| m.seeds.iter().flat_map(|s| s.curve.iter().map(|p| p.step)))
+            .flat_map(|m| {
+                m.seeds.iter().flat_map(|s| {
+                    s.curve
+                        .iter()
+                        .map(|p| p.step)
+                        .chain(s.not_kept.iter().copied())
+                })
+            })
             .collect();
         md.push_str("| step |");
         for m in &self.methods {
@@ -882,22 +893,52 @@ impl ExperimentResults {
                     .filter_map(|s| s.curve.iter().find(|p| p.step == step))
                     .map(|p| p.success.successes.to_string())
                     .collect();
-                if n == 0 {
+                let lost: Vec<String> = m
+                    .seeds
+                    .iter()
+                    .filter(|s| s.not_kept.contains(&step))
+                    .map(|s| s.seed.to_string())
+                    .collect();
+                let lost = match lost.len() {
+                    0 => String::new(),
+                    1 => format!("seed {} not kept", lost[0]),
+                    _ => format!("seeds {} not kept", lost.join(", ")),
+                };
+                if n == 0 && lost.is_empty() {
                     md.push_str(" |");
+                } else if n == 0 {
+                    md.push_str(&format!(" {lost} |"));
                 } else {
                     md.push_str(&format!(
-                        " {}{}{} |",
+                        " {}{}{}{} |",
                         Rate::new(k, n).text(),
                         if per_seed.len() > 1 {
                             format!("; per seed {}", per_seed.join(" / "))
                         } else {
                             String::new()
                         },
-                        val.map(|v| format!(", val {v:.3}")).unwrap_or_default()
+                        val.map(|v| format!(", val {v:.3}")).unwrap_or_default(),
+                        if lost.is_empty() {
+                            lost
+                        } else {
+                            format!("; {lost}")
+                        }
                     ));
                 }
             }
             md.push('\n');
+        }
+        if self
+            .methods
+            .iter()
+            .any(|m| m.seeds.iter().any(|s| !s.not_kept.is_empty()))
+        {
+            md.push_str(
+                "\n**not kept**: that seed's run no longer has the checkpoint, and it was not \
+                 rolled out under these settings before (a run restored from a carry holds only \
+                 the checkpoints the carry did: its last, and those its final evaluations \
+                 exported); its curve chose among the steps it has.\n",
+            );
         }
         if let Some(s) = &self.sweep {
             md.push_str(&format!(
@@ -1142,7 +1183,7 @@ pub fn estimate(
             run.invocation.display(),
             rate
         ));
-        let points = curve_points(plan, run)?;
+        let (points, not_kept) = crate::runner::curve(plan, run)?;
         let curve_settings = plan.curve_settings();
         let left_points = points
             .iter()
@@ -1167,11 +1208,17 @@ pub fn estimate(
             + eval_secs(finals.saturating_sub(done_finals) * e.eval.episodes);
         total += secs;
         lines.push(format!(
-            "      {:>6}  eval {}: {} of {} curve points and {} final evaluations left ({env_note})",
+            "      {:>6}  eval {}: {} of {} curve points{} and {} final evaluations left \
+             ({env_note})",
             minutes(secs),
             run.name,
             left_points,
             points.len(),
+            if not_kept.is_empty() {
+                String::new()
+            } else {
+                format!(" ({} not kept)", not_kept.len())
+            },
             finals.saturating_sub(done_finals)
         ));
     }
@@ -1245,6 +1292,7 @@ mod tests {
             earlier_sitting: false,
             data_sha256: BTreeMap::new(),
             curve: Vec::new(),
+            not_kept: Vec::new(),
             finals: finals
                 .iter()
                 .map(|&(checkpoint, step, successes)| Evaluated {
@@ -1290,6 +1338,54 @@ mod tests {
             alone.pooled_final("last").unwrap().text(),
             "70.5% (step 24000)"
         );
+    }
+
+    /// A curve step one seed no longer has is said in the curve table, beside the others'.
+    #[test]
+    fn curve_steps_a_seed_does_not_keep_are_named_in_the_curve_table() {
+        let plan = Plan::new(crate::plan::test_experiment("")).unwrap();
+        let point = |step, successes| CurvePoint {
+            step,
+            success: Rate::new(successes, 50),
+            val_loss: None,
+        };
+        let mut restored = seed(2, &[("best rollout", 24000, 150)]);
+        restored.curve = vec![point(16000, 20), point(24000, 40)];
+        restored.not_kept = vec![4000];
+        let mut whole = seed(0, &[("best rollout", 24000, 160)]);
+        whole.curve = vec![point(4000, 1), point(16000, 30), point(24000, 45)];
+        let results = |seeds: Vec<SeedResult>| ExperimentResults {
+            name: "t".into(),
+            description: String::new(),
+            sources: Vec::new(),
+            curve: serde_json::Value::Null,
+            eval: serde_json::Value::Null,
+            methods: vec![MethodResult {
+                name: "DT-3".into(),
+                paper: None,
+                data: Vec::new(),
+                flags: serde_json::Value::Null,
+                seeds,
+                selected: None,
+                selected_seeds: 0,
+            }],
+            sweep: None,
+            complete: false,
+            wall_s: BTreeMap::new(),
+            machines: BTreeMap::new(),
+        };
+        let md = results(vec![restored.clone()]).markdown(&plan, "dtpipe experiment t.toml");
+        assert!(md.contains("| 4000 | seed 2 not kept |"), "{md}");
+        assert!(md.contains("**not kept**"), "{md}");
+        let md = results(vec![whole.clone(), restored.clone()]).markdown(&plan, "x");
+        let one = format!("| 4000 | {}; seed 2 not kept |", Rate::new(1, 50).text());
+        assert!(md.contains(&one), "{md}");
+        assert!(md.contains("| 16000 | 50/100"), "{md}");
+        let md = results(vec![whole]).markdown(&plan, "x");
+        assert!(!md.contains("not kept"), "{md}");
+        // A record read back keeps the steps.
+        let text = serde_json::to_string(&restored).unwrap();
+        assert_eq!(serde_json::from_str::<SeedResult>(&text).unwrap(), restored);
     }
 
     /// Seeds made on machines whose collected files differ are named under the data table;

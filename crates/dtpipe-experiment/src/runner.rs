@@ -471,19 +471,49 @@ fn name_of(plan: &Plan, run: &RunPlan, step: u64, fallback: Option<&str>) -> Str
 /// A learning curve: each kept step, with (successes, finished episodes) once evaluated.
 pub type CurvePoints = Vec<(u64, Option<(usize, usize)>)>;
 
-/// The curve's points, from the reports written so far.
+/// The curve's points, from the reports written so far; without the [`not_kept`] ones.
 pub fn curve_points(plan: &Plan, run: &RunPlan) -> Result<CurvePoints> {
+    Ok(curve(plan, run)?.0)
+}
+
+/// The curve steps whose rollout can no longer be made: no report, and neither the policy nor
+/// the checkpoint it would be exported from, though training has passed the step. A run
+/// restored from a carry holds only the checkpoints the carry did (its last, and those its
+/// final evaluations export), so another action rule's curve over it (a `runs-of` file) has
+/// only those; the curve chooses among the steps it has, and the results say which it lacks.
+pub fn not_kept(plan: &Plan, run: &RunPlan) -> Result<Vec<u64>> {
+    Ok(curve(plan, run)?.1)
+}
+
+pub(crate) fn curve(plan: &Plan, run: &RunPlan) -> Result<(CurvePoints, Vec<u64>)> {
     let settings = plan.curve_settings();
-    plan.curve_steps(run)
-        .into_iter()
-        .map(|step| {
-            let report = read_report(&plan.report_path(run, step, &settings))?;
-            Ok((
-                step,
-                report.map(|r| (r.results[0].successes, r.results[0].finished)),
-            ))
-        })
-        .collect()
+    let state = train_state(run)?;
+    let (mut points, mut lost) = (Vec::new(), Vec::new());
+    for step in plan.curve_steps(run) {
+        let report = read_report(&plan.report_path(run, step, &settings))?;
+        if report.is_none() && rollout_lost(plan, run, step, state)? {
+            lost.push(step);
+            continue;
+        }
+        points.push((
+            step,
+            report.map(|r| (r.results[0].successes, r.results[0].finished)),
+        ));
+    }
+    Ok((points, lost))
+}
+
+/// Whether the policy of `step` can no longer be exported: training is past it and neither
+/// the policy nor its kept checkpoint is there.
+fn rollout_lost(plan: &Plan, run: &RunPlan, step: u64, state: TrainState) -> Result<bool> {
+    let passed = match state {
+        TrainState::Done => true,
+        TrainState::Resume { from } => step < from,
+        TrainState::Fresh { .. } => false,
+    };
+    Ok(passed
+        && !plan.policy_path(run, step).exists()
+        && !checkpoint_path(&run.dir, &kept_checkpoint(step)).exists())
 }
 
 struct Runner<'a> {
@@ -635,9 +665,8 @@ impl Runner<'_> {
             bail!(
                 "{what}: its checkpoint {} is not there. A run restored from a carry has only the \
                  checkpoints the carry held (its last, and those its final evaluations export), \
-                 so a rollout of another checkpoint, such as another action rule's learning \
-                 curve, needs the sitting that trained the run, or the run trained again from \
-                 the start (move {} away)",
+                 so a rollout of another checkpoint needs the sitting that trained the run, or \
+                 the run trained again from the start (move {} away)",
                 weights.display(),
                 run.dir.display()
             );
@@ -792,6 +821,18 @@ impl Runner<'_> {
                     return Ok(false);
                 }
                 if curve_steps.contains(&step) {
+                    let report = plan.report_path(run, step, &curve);
+                    if read_report(&report)?.is_none()
+                        && rollout_lost(plan, run, step, train_state(run)?)?
+                    {
+                        (self.log)(&format!(
+                            "not kept curve    {} step {step}: neither its checkpoint nor its \
+                             policy is here (a run restored from a carry has only the \
+                             checkpoints the carry held); the curve chooses among the others",
+                            run.name
+                        ));
+                        continue;
+                    }
                     let before = self.executed;
                     if !self.evaluate(run, step, &kept_checkpoint(step), &curve, "curve   ")? {
                         return Ok(false);
@@ -1297,6 +1338,35 @@ mod tests {
         assert_eq!(saved.machines_of(&report), here);
         // Done once: nothing left to rename.
         assert!(plan.legacy_runs().is_empty());
+    }
+
+    /// A curve step training has passed, with neither its policy nor its checkpoint (a run
+    /// restored from a carry), is not kept; either file, or training not there yet, keeps it.
+    #[test]
+    fn a_passed_step_without_its_checkpoint_or_policy_is_not_kept() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut e = crate::plan::test_experiment("");
+        e.work = Some(tmp.path().join("work"));
+        let plan = Plan::new(e).unwrap();
+        let run = &plan.runs[0];
+        let step = plan.curve_steps(run)[0];
+        let lost = |state| rollout_lost(&plan, run, step, state).unwrap();
+        assert!(lost(TrainState::Done));
+        assert!(lost(TrainState::Resume { from: step + 1 }));
+        assert!(
+            !lost(TrainState::Resume { from: step }),
+            "paused there: it is kept"
+        );
+        assert!(!lost(TrainState::Fresh { overwrite: false }));
+        let weights = checkpoint_path(&run.dir, &kept_checkpoint(step));
+        std::fs::create_dir_all(weights.parent().unwrap()).unwrap();
+        std::fs::write(&weights, "w").unwrap();
+        assert!(!lost(TrainState::Done), "its checkpoint is there");
+        std::fs::remove_file(&weights).unwrap();
+        let policy = plan.policy_path(run, step);
+        std::fs::create_dir_all(policy.parent().unwrap()).unwrap();
+        std::fs::write(&policy, "p").unwrap();
+        assert!(!lost(TrainState::Done), "its policy is there");
     }
 
     #[test]
