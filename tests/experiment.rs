@@ -322,7 +322,7 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
     let beside = ok(experiment(&file).output().unwrap());
     assert!(
         beside.contains("busy     bc-s0-")
-            && beside.contains("is being worked on by a `dtpipe experiment` by another process")
+            && beside.contains("is being worked on by a `dtpipe experiment` in another process")
             && !beside.contains("train    bc-s0-")
             && beside.contains("run      train    dt-3-s0-")
             && beside.contains("skipped  sweep (it waits for the runs left to another process)")

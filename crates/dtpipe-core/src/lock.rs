@@ -40,11 +40,12 @@ impl Role {
         }
     }
 
-    /// What the holder is doing to the run, for messages ("being trained").
+    /// What the holder is doing to the run, up to the holder, for messages ("being trained
+    /// by" another process).
     pub fn doing(self) -> &'static str {
         match self {
-            Role::Trainer => "being trained",
-            Role::Experiment => "being worked on by a `dtpipe experiment`",
+            Role::Trainer => "being trained by",
+            Role::Experiment => "being worked on by a `dtpipe experiment` in",
         }
     }
 }
@@ -114,7 +115,7 @@ fn busy(run: &Path, holder: &Holder) -> io::Error {
     io::Error::new(
         io::ErrorKind::WouldBlock,
         format!(
-            "{} is {} by {holder}, which holds {}; wait for it to finish or stop it first",
+            "{} is {} {holder}, which holds {}; wait for it to finish or stop it first",
             run.display(),
             holder.role.doing(),
             holder.path.display()
@@ -310,7 +311,7 @@ mod tests {
         assert_eq!(err.kind(), io::ErrorKind::WouldBlock);
         assert!(
             err.to_string()
-                .contains("dt-3-s0 is being worked on by a `dtpipe experiment` by another process"),
+                .contains("dt-3-s0 is being worked on by a `dtpipe experiment` in another process"),
             "{err}"
         );
         let holder = RunLock::holder(&run, Role::Experiment).unwrap().unwrap();

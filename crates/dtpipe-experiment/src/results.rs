@@ -1131,7 +1131,7 @@ pub fn estimate(
         }
         if let Some(holder) = busy.get(&run.name) {
             lines.push(format!(
-                "busy          {} ({} by {holder}; left to it)",
+                "busy          {} ({} {holder}; left to it)",
                 run.name,
                 holder.role.doing()
             ));

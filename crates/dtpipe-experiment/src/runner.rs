@@ -564,7 +564,7 @@ impl Runner<'_> {
         };
         if !self.busy.contains(&run.name) {
             (self.log)(&format!(
-                "busy     {} is {} by {holder}, which holds {}: left to it",
+                "busy     {} is {} {holder}, which holds {}: left to it",
                 run.name,
                 holder.role.doing(),
                 holder.path.display()
