@@ -442,6 +442,71 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
     assert_eq!(f["sweep"], a["sweep"]);
     assert!(!fresh.join("results/carried").exists());
 
+    // Another action rule over the restored run (what a `runs-of` file does: the same work
+    // directory, its own results), after losing a curve checkpoint and its policy as a run
+    // restored from a carry does: that step is "not kept", and the curve chooses among the rest.
+    let bc_dir = std::fs::read_dir(fresh.join("work/runs"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| {
+            p.file_name()
+                .unwrap()
+                .to_str()
+                .unwrap()
+                .starts_with("bc-s0-")
+        })
+        .unwrap();
+    let bc_name = bc_dir.file_name().unwrap().to_str().unwrap().to_string();
+    std::fs::remove_file(bc_dir.join("checkpoints/step-600.safetensors")).unwrap();
+    // Its curve report came with the carry, so its policy was never exported here.
+    assert!(
+        !walk(&fresh.join("work/policies")).iter().any(|p| p
+            .to_str()
+            .unwrap()
+            .ends_with("step600.onnx")
+            && p.to_str().unwrap().contains("bc-s0-")),
+        "the restored run's step-600 policy was exported"
+    );
+    let mode_file = fresh.join("tiny-mode.toml");
+    std::fs::write(
+        &mode_file,
+        format!(
+            "base = \"tiny.toml\"\nname = \"tiny-mode\"\nwork = \"{}\"\nresults = \"{}\"\n\
+             [eval]\nactions = \"mode\"\n",
+            fresh.join("work").display(),
+            fresh.join("mode/results").display()
+        ),
+    )
+    .unwrap();
+    let mode = ok(experiment(&mode_file)
+        .args(["--only", "BC"])
+        .output()
+        .unwrap());
+    assert!(
+        mode.contains(&format!("not kept curve    {bc_name} step 600"))
+            && !mode.contains("run      train"),
+        "{mode}"
+    );
+    let m = results(&fresh.join("mode"));
+    let bc = &m["methods"][0]["seeds"][0];
+    assert_eq!(bc["not_kept"], serde_json::json!([600]), "{m:#}");
+    let steps: Vec<u64> = bc["curve"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(steps, [1200], "{m:#}");
+    let chosen = bc["finals"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["checkpoint"] == "best rollout")
+        .unwrap();
+    assert_eq!(chosen["step"], 1200, "{m:#}");
+    let md = std::fs::read_to_string(fresh.join("mode/results/results.md")).unwrap();
+    assert!(md.contains("| 600 | seed 0 not kept |"), "{md}");
+
     // A third run finds everything done and changes nothing.
     let third = ok(experiment(&file).output().unwrap());
     assert!(!third.contains("run      "), "{third}");
