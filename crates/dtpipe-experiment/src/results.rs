@@ -86,7 +86,7 @@ pub struct SeedResult {
     pub earlier_sitting: bool,
     pub curve: Vec<CurvePoint>,
     /// Curve steps whose checkpoint this run no longer has and that were never rolled out
-    /// under these settings ([`crate::runner::not_kept`]): the curve chose among the others.
+    /// under these settings ([`crate::runner::curve`]): the curve chose among the others.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub not_kept: Vec<u64>,
     pub finals: Vec<Evaluated>,

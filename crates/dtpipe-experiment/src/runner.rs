@@ -471,21 +471,19 @@ fn name_of(plan: &Plan, run: &RunPlan, step: u64, fallback: Option<&str>) -> Str
 /// A learning curve: each kept step, with (successes, finished episodes) once evaluated.
 pub type CurvePoints = Vec<(u64, Option<(usize, usize)>)>;
 
-/// The curve's points, from the reports written so far; without the [`not_kept`] ones.
+/// The curve's points, from the reports written so far; without the not-kept ones
+/// ([`curve`]).
 pub fn curve_points(plan: &Plan, run: &RunPlan) -> Result<CurvePoints> {
     Ok(curve(plan, run)?.0)
 }
 
-/// The curve steps whose rollout can no longer be made: no report, and neither the policy nor
-/// the checkpoint it would be exported from, though training has passed the step. A run
-/// restored from a carry holds only the checkpoints the carry did (its last, and those its
-/// final evaluations export), so another action rule's curve over it (a `runs-of` file) has
-/// only those; the curve chooses among the steps it has, and the results say which it lacks.
-pub fn not_kept(plan: &Plan, run: &RunPlan) -> Result<Vec<u64>> {
-    Ok(curve(plan, run)?.1)
-}
-
-pub(crate) fn curve(plan: &Plan, run: &RunPlan) -> Result<(CurvePoints, Vec<u64>)> {
+/// The curve's points, and apart from them the steps not kept: those whose rollout can no
+/// longer be made (no report, and neither the policy nor the checkpoint it would be exported
+/// from, though training has passed the step). A run restored from a carry holds only the
+/// checkpoints the carry did (its last, and those its final evaluations export), so another
+/// action rule's curve over it (a `runs-of` file) has only those; the curve chooses among the
+/// steps it has, and the results say which it lacks.
+pub fn curve(plan: &Plan, run: &RunPlan) -> Result<(CurvePoints, Vec<u64>)> {
     let settings = plan.curve_settings();
     let state = train_state(run)?;
     let (mut points, mut lost) = (Vec::new(), Vec::new());
