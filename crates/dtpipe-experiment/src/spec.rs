@@ -20,15 +20,15 @@ pub struct Experiment {
     pub name: String,
     #[serde(default)]
     pub description: String,
-    /// Where stage outputs go (not committed) [default: out/experiments/<name>, with collected
-    /// data shared across experiments in out/experiments/collect].
+    /// Where stage outputs go (not committed) (default: `out/experiments/<name>`, with collected
+    /// data shared across experiments in out/experiments/collect).
     pub work: Option<PathBuf>,
     /// Use the default work directory of the experiment of this name (its data, trained runs
     /// and policies) instead of one's own: for an experiment that evaluates another's runs
     /// differently. Stages are keyed by their settings, so its own rollouts sit beside the
     /// other's without replacing them. Collected data stays shared.
     pub runs_of: Option<String>,
-    /// Where the table and figures go (committed) [default: results/<name>].
+    /// Where the table and figures go (committed) (default: `results/<name>`).
     pub results: Option<PathBuf>,
     /// Env workers for collection and evaluation.
     #[serde(default = "default_workers")]
