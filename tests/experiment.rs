@@ -86,6 +86,15 @@ fn results(dir: &Path) -> Value {
     serde_json::from_str(&text).unwrap()
 }
 
+/// The entry of `dir` whose name starts with `prefix`.
+fn entry_starting_with(dir: &Path, prefix: &str) -> PathBuf {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.file_name().unwrap().to_str().unwrap().starts_with(prefix))
+        .unwrap_or_else(|| panic!("nothing in {} starts with {prefix}", dir.display()))
+}
+
 /// Every file under `dir`.
 fn walk(dir: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();
@@ -167,17 +176,7 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
     let mut hashes = serde_json::Map::new();
     for source in a["sources"].as_array().unwrap() {
         let tag = source["tag"].as_str().unwrap();
-        let file = std::fs::read_dir(straight.join("work/collect"))
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .find(|p| {
-                p.file_name()
-                    .unwrap()
-                    .to_str()
-                    .unwrap()
-                    .starts_with(&format!("{tag}-"))
-            })
-            .unwrap();
+        let file = entry_starting_with(&straight.join("work/collect"), &format!("{tag}-"));
         let sha = dtpipe_dataset::sha256_file(&file).unwrap();
         assert_eq!(source["sha256"], sha, "{source:#}");
         hashes.insert(tag.to_string(), Value::String(sha));
@@ -445,17 +444,7 @@ fn an_interrupted_experiment_continues_to_the_same_results() {
     // Another action rule over the restored run (what a `runs-of` file does: the same work
     // directory, its own results), after losing a curve checkpoint and its policy as a run
     // restored from a carry does: that step is "not kept", and the curve chooses among the rest.
-    let bc_dir = std::fs::read_dir(fresh.join("work/runs"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .find(|p| {
-            p.file_name()
-                .unwrap()
-                .to_str()
-                .unwrap()
-                .starts_with("bc-s0-")
-        })
-        .unwrap();
+    let bc_dir = entry_starting_with(&fresh.join("work/runs"), "bc-s0-");
     let bc_name = bc_dir.file_name().unwrap().to_str().unwrap().to_string();
     std::fs::remove_file(bc_dir.join("checkpoints/step-600.safetensors")).unwrap();
     // Its curve report came with the carry, so its policy was never exported here.

@@ -1305,6 +1305,30 @@ mod tests {
         }
     }
 
+    /// An experiment's results with one row, DT-3, of `seeds`.
+    fn one_row(sources: Vec<SourceResult>, seeds: Vec<SeedResult>) -> ExperimentResults {
+        ExperimentResults {
+            name: "t".into(),
+            description: String::new(),
+            sources,
+            curve: serde_json::Value::Null,
+            eval: serde_json::Value::Null,
+            methods: vec![MethodResult {
+                name: "DT-3".into(),
+                paper: None,
+                data: Vec::new(),
+                flags: serde_json::Value::Null,
+                seeds,
+                selected: None,
+                selected_seeds: 0,
+            }],
+            sweep: None,
+            complete: false,
+            wall_s: BTreeMap::new(),
+            machines: BTreeMap::new(),
+        }
+    }
+
     #[test]
     fn fresh_episode_numbers_pool_over_the_seeds_that_have_them() {
         let method = MethodResult {
@@ -1354,26 +1378,7 @@ mod tests {
         restored.not_kept = vec![4000];
         let mut whole = seed(0, &[("best rollout", 24000, 160)]);
         whole.curve = vec![point(4000, 1), point(16000, 30), point(24000, 45)];
-        let results = |seeds: Vec<SeedResult>| ExperimentResults {
-            name: "t".into(),
-            description: String::new(),
-            sources: Vec::new(),
-            curve: serde_json::Value::Null,
-            eval: serde_json::Value::Null,
-            methods: vec![MethodResult {
-                name: "DT-3".into(),
-                paper: None,
-                data: Vec::new(),
-                flags: serde_json::Value::Null,
-                seeds,
-                selected: None,
-                selected_seeds: 0,
-            }],
-            sweep: None,
-            complete: false,
-            wall_s: BTreeMap::new(),
-            machines: BTreeMap::new(),
-        };
+        let results = |seeds| one_row(Vec::new(), seeds);
         let md = results(vec![restored.clone()]).markdown(&plan, "dtpipe experiment t.toml");
         assert!(md.contains("| 4000 | seed 2 not kept |"), "{md}");
         assert!(md.contains("**not kept**"), "{md}");
@@ -1411,26 +1416,10 @@ mod tests {
             steps: 1,
             sha256: Some(sha),
         };
-        let mut results = ExperimentResults {
-            name: "t".into(),
-            description: String::new(),
-            sources: vec![source("ph", "ab".repeat(32)), source("mg", "cd".repeat(32))],
-            curve: serde_json::Value::Null,
-            eval: serde_json::Value::Null,
-            methods: vec![MethodResult {
-                name: "DT-3".into(),
-                paper: None,
-                data: Vec::new(),
-                flags: serde_json::Value::Null,
-                seeds: vec![same.clone(), other, older],
-                selected: None,
-                selected_seeds: 0,
-            }],
-            sweep: None,
-            complete: false,
-            wall_s: BTreeMap::new(),
-            machines: BTreeMap::new(),
-        };
+        let mut results = one_row(
+            vec![source("ph", "ab".repeat(32)), source("mg", "cd".repeat(32))],
+            vec![same.clone(), other, older],
+        );
         let notes = results.data_notes();
         assert_eq!(notes.len(), 2, "{notes:?}");
         assert!(notes[0].starts_with("**`dt-3-s1` was trained on other bytes**: mg efefefefefef (the table's: cdcdcdcdcdcd)"), "{}", notes[0]);

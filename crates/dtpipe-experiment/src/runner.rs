@@ -819,10 +819,7 @@ impl Runner<'_> {
                     return Ok(false);
                 }
                 if curve_steps.contains(&step) {
-                    let report = plan.report_path(run, step, &curve);
-                    if read_report(&report)?.is_none()
-                        && rollout_lost(plan, run, step, train_state(run)?)?
-                    {
+                    if self::curve(plan, run)?.1.contains(&step) {
                         (self.log)(&format!(
                             "not kept curve    {} step {step}: neither its checkpoint nor its \
                              policy is here (a run restored from a carry has only the \
