@@ -57,11 +57,6 @@ impl Selection {
         }
     }
 
-    /// Whether it names every run.
-    pub fn is_all(&self) -> bool {
-        self.methods.is_empty() && self.seeds.is_empty()
-    }
-
     /// Whether `run` is one it names.
     pub fn contains(&self, run: &RunPlan) -> bool {
         (self.methods.is_empty() || self.methods.contains(&run.method))
@@ -1127,7 +1122,7 @@ mod tests {
                 .collect()
         };
         let all = Selection::default();
-        assert!(all.is_all() && all.check(&plan).is_ok());
+        assert!(all.check(&plan).is_ok());
         assert_eq!(names(&all).len(), plan.runs.len());
         let dt = Selection::methods(&["DT-3"]);
         assert_eq!(names(&dt), [("DT-3".into(), 0), ("DT-3".into(), 1)]);
