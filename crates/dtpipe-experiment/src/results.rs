@@ -670,11 +670,17 @@ impl ExperimentResults {
         md.push_str(&format!(
             "Made by `{command}` (every stage's command line is printed as it runs; \
              `--dry-run` lists them). {}\n\n",
-            if self.complete {
-                "Every stage is done."
-            } else {
-                "**Not every stage is done yet**: rows without numbers are still to run; rerun \
-                 the command to continue."
+            match (self.complete, &e.runs_of) {
+                (true, _) => "Every stage is done.".to_string(),
+                (false, None) => "**Not every stage is done yet**: rows without numbers are \
+                                  still to run; rerun the command to continue."
+                    .to_string(),
+                (false, Some(owner)) => format!(
+                    "**Not every stage is done yet**: rows without numbers are still to run. \
+                     This file trains none of its runs (they are `{owner}`'s): one not trained \
+                     in the work directory waits for `{owner}`'s file to train it; rerun the \
+                     command then."
+                ),
             }
         ));
         md.push_str("## Data\n\n| source | made by | episodes | successful | steps | sha256 |\n|---|---|---:|---:|---:|---|\n");
@@ -1050,11 +1056,23 @@ pub fn estimate(
             busy.insert(run.name.clone(), holder);
         }
     }
+    // The runs a `runs-of` file leaves to the experiment that trains them.
+    let mut untrained = BTreeMap::new();
+    for run in plan.runs.iter().filter(|r| selected(r)) {
+        if let Some(why) = crate::runner::untrained_here(plan, run)? {
+            untrained.insert(run.name.clone(), why);
+        }
+    }
     // Data is needed only by runs the record does not hold.
     let pending: Vec<&RunPlan> = plan
         .runs
         .iter()
-        .filter(|r| selected(r) && recorded.run(plan, r).is_none() && !busy.contains_key(&r.name))
+        .filter(|r| {
+            selected(r)
+                && recorded.run(plan, r).is_none()
+                && !busy.contains_key(&r.name)
+                && !untrained.contains_key(&r.name)
+        })
         .collect();
     let needed = |tag: &str| {
         pending
@@ -1134,6 +1152,14 @@ pub fn estimate(
                 "busy          {} ({} {holder}; left to it)",
                 run.name,
                 holder.role.doing()
+            ));
+            continue;
+        }
+        if let Some(why) = untrained.get(&run.name) {
+            lines.push(format!(
+                "untrained     {} ({why}; this file trains none: `{}`'s runs)",
+                run.name,
+                e.runs_of.as_deref().unwrap_or_default()
             ));
             continue;
         }
@@ -1236,6 +1262,12 @@ pub fn estimate(
             SweepStage::Waits if !busy.is_empty() => {
                 lines.push(
                     "skipped       sweep (it waits for the runs left to another process)".into(),
+                );
+                None
+            }
+            SweepStage::Waits if !untrained.is_empty() => {
+                lines.push(
+                    "skipped       sweep (it waits for the runs this file does not train)".into(),
                 );
                 None
             }

@@ -406,6 +406,26 @@ pub fn train_state(run: &RunPlan) -> Result<TrainState> {
     })
 }
 
+/// Why a `runs-of` file leaves `run` alone, if it does: such a file evaluates another
+/// experiment's trained runs and trains none (training, records and carries are that
+/// experiment's), so a run not finished in the shared work directory, and not carried finished
+/// in the file's own results, is logged `untrained` and left. `None` for a run it can evaluate,
+/// and for every run of a file that trains its own.
+pub fn untrained_here(plan: &Plan, run: &RunPlan) -> Result<Option<String>> {
+    if plan.experiment.runs_of.is_none() {
+        return Ok(None);
+    }
+    Ok(match train_state(run)? {
+        TrainState::Done => None,
+        TrainState::Resume { from } => Some(format!("trained to step {from} of {}", run.steps)),
+        TrainState::Fresh { .. } => match carry::load(plan, run)? {
+            Some(c) if c.step >= run.steps => None,
+            Some(c) => Some(format!("carried at step {} of {}", c.step, run.steps)),
+            None => Some("not trained in this work directory".to_string()),
+        },
+    })
+}
+
 /// A complete evaluation report, if `path` holds one.
 pub fn read_report(path: &Path) -> Result<Option<Report>> {
     if !path.exists() {
@@ -524,6 +544,9 @@ struct Runner<'a> {
     command: &'a str,
     /// Runs left alone because another process was training them.
     busy: Vec<String>,
+    /// Runs a `runs-of` file left alone because their training is not finished here
+    /// ([`untrained_here`]).
+    untrained: Vec<String>,
     log: &'a mut dyn FnMut(&str),
 }
 
@@ -790,6 +813,16 @@ impl Runner<'_> {
             let Some(_claim) = self.claim(run)? else {
                 continue;
             };
+            if let Some(why) = untrained_here(plan, run)? {
+                (self.log)(&format!(
+                    "untrained {} ({why}): this file evaluates `{}`'s trained runs and trains \
+                     none",
+                    run.name,
+                    plan.experiment.runs_of.as_deref().unwrap_or_default()
+                ));
+                self.untrained.push(run.name.clone());
+                continue;
+            }
             if !self.dataset(run.dataset)? {
                 return Ok(false);
             }
@@ -855,6 +888,10 @@ impl Runner<'_> {
                     (self.log)("skipped  sweep (it waits for the runs left to another process)");
                     return Ok(true);
                 }
+                results::SweepStage::Waits if !self.untrained.is_empty() => {
+                    (self.log)("skipped  sweep (it waits for the runs this file does not train)");
+                    return Ok(true);
+                }
                 results::SweepStage::Waits => {
                     (self.log)(&format!(
                         "skipped  sweep (runs not named by {} are still to run)",
@@ -886,6 +923,16 @@ impl Runner<'_> {
                 let Some(_claim) = self.claim(run)? else {
                     return Ok(true);
                 };
+                if let Some(owner) = &plan.experiment.runs_of
+                    && train_state(run)? != TrainState::Done
+                {
+                    (self.log)(&format!(
+                        "skipped  sweep: it needs {}'s checkpoint at step {step}, which only its \
+                         record names, and this file trains none (`{owner}`'s runs)",
+                        run.name
+                    ));
+                    return Ok(true);
+                }
                 if train_state(run)? != TrainState::Done {
                     // Its record stands for the table, but the sweep needs its checkpoint.
                     (self.log)(&format!(
@@ -1081,6 +1128,7 @@ pub fn run(
         only: &opts.only,
         command: &opts.command,
         busy: Vec::new(),
+        untrained: Vec::new(),
         log,
     };
     let finished = runner.all()?;
@@ -1090,6 +1138,20 @@ pub fn run(
              is done",
             runner.busy.len(),
             runner.busy.join(", "),
+            opts.command,
+            opts.only.args()
+        ));
+    }
+    if !runner.untrained.is_empty() {
+        (runner.log)(&format!(
+            "left     {} run(s) untrained ({}): this file evaluates `{}`'s trained runs and \
+             trains none; train them with that experiment's file (`--ignore-recorded` for a run \
+             its results.json records but this work directory lacks: trained again, it is \
+             another run than the recorded one unless on the same kind of CPU), then rerun \
+             `{}{}`",
+            runner.untrained.len(),
+            runner.untrained.join(", "),
+            plan.experiment.runs_of.as_deref().unwrap_or_default(),
             opts.command,
             opts.only.args()
         ));
@@ -1357,6 +1419,73 @@ mod tests {
         std::fs::create_dir_all(policy.parent().unwrap()).unwrap();
         std::fs::write(&policy, "p").unwrap();
         assert!(!lost(TrainState::Done), "its policy is there");
+    }
+
+    /// An executor that records what it is asked to run and runs nothing.
+    struct Refuses(Vec<String>);
+
+    impl Executor for Refuses {
+        fn run(&mut self, what: &str, _: &Invocation) -> Result<bool> {
+            self.0.push(what.to_string());
+            bail!("{what}: nothing may run here")
+        }
+    }
+
+    /// A `runs-of` file trains none of its runs: on a work directory without them (a fresh
+    /// checkout of the other experiment's recorded runs) it runs nothing, not even the data,
+    /// says each run is untrained and what trains it, and its dry run counts no time for them.
+    #[test]
+    fn a_runs_of_file_leaves_runs_it_would_have_to_train() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut e = crate::plan::test_experiment("");
+        e.work = Some(tmp.path().join("work"));
+        e.results = Some(tmp.path().join("results"));
+        let own = Plan::new(e.clone()).unwrap();
+        assert_eq!(untrained_here(&own, &own.runs[0]).unwrap(), None);
+        e.runs_of = Some("t-owner".into());
+        let plan = Plan::new(e).unwrap();
+        assert_eq!(
+            untrained_here(&plan, &plan.runs[0]).unwrap().as_deref(),
+            Some("not trained in this work directory")
+        );
+        let mut exec = Refuses(Vec::new());
+        let mut lines = Vec::new();
+        let opts = RunOptions {
+            command: "dtpipe experiment t.toml".into(),
+            ..RunOptions::default()
+        };
+        let (outcome, _) =
+            run(&plan, &mut exec, &opts, &mut |l| lines.push(l.to_string())).unwrap();
+        assert!(exec.0.is_empty(), "ran {:?}", exec.0);
+        assert_eq!(outcome, Outcome::Complete);
+        let untrained = lines.iter().filter(|l| l.starts_with("untrained ")).count();
+        assert_eq!(untrained, plan.runs.len(), "{lines:#?}");
+        assert!(
+            lines.iter().any(|l| l
+                .starts_with(&format!("left     {} run(s) untrained", plan.runs.len()))
+                && l.contains("`t-owner`")),
+            "{lines:#?}"
+        );
+        let md = std::fs::read_to_string(tmp.path().join("results/results.md")).unwrap();
+        assert!(
+            md.contains("This file trains none of its runs (they are `t-owner`'s)"),
+            "{md}"
+        );
+        lines.clear();
+        let dry = RunOptions {
+            dry_run: true,
+            ..opts
+        };
+        run(&plan, &mut exec, &dry, &mut |l| lines.push(l.to_string())).unwrap();
+        assert!(
+            lines
+                .iter()
+                .filter(|l| l.starts_with("untrained     "))
+                .count()
+                == plan.runs.len()
+                && !lines.iter().any(|l| l.starts_with("todo")),
+            "{lines:#?}"
+        );
     }
 
     #[test]
