@@ -1004,23 +1004,34 @@ pub fn pooled_at(m: &MethodResult, step: u64) -> (usize, usize) {
         })
 }
 
-/// Training samples per second measured by finished runs of the same preset and K.
-fn measured_rate(plan: &Plan, run: &RunPlan) -> Result<Option<f64>> {
+/// Training samples per second measured by the runs of the same preset and K, with what it is:
+/// the median of the rows this machine logged where there are any (another CPU trains at
+/// another rate: a run carried across sittings can hold both), else of every row.
+fn measured_rate(plan: &Plan, run: &RunPlan) -> Result<Option<(f64, &'static str)>> {
     let same = |r: &RunPlan| {
         r.flags.get("preset") == run.flags.get("preset")
             && crate::plan::context_of(&r.flags).ok() == crate::plan::context_of(&run.flags).ok()
     };
-    let mut rates = Vec::new();
+    let here = crate::machine::this_machine();
+    let (mut mine, mut all) = (Vec::new(), Vec::new());
     for r in plan.runs.iter().filter(|r| same(r)) {
         for row in read_metrics(&r.dir)? {
-            rates.push(row.samples_per_s);
+            if row.machine.as_deref() == Some(here) {
+                mine.push(row.samples_per_s);
+            }
+            all.push(row.samples_per_s);
         }
     }
+    let (mut rates, note) = if mine.is_empty() {
+        (all, "measured on other machines")
+    } else {
+        (mine, "measured here")
+    };
     if rates.is_empty() {
         return Ok(None);
     }
     rates.sort_by(f64::total_cmp);
-    Ok(Some(rates[rates.len() / 2]))
+    Ok(Some((rates[rates.len() / 2], note)))
 }
 
 /// Env steps a collected demo takes (failed attempts aside): the mean demo length of dtpipe's
@@ -1169,7 +1180,7 @@ pub fn estimate(
             .and_then(|v| v.as_integer())
             .unwrap_or(256) as f64;
         let (rate, note) = match measured_rate(plan, run)? {
-            Some(r) => (r, "measured here"),
+            Some(measured) => measured,
             None => {
                 let k = crate::plan::context_of(&run.flags)?.1 as f64;
                 let preset = run
@@ -1359,6 +1370,68 @@ mod tests {
             wall_s: BTreeMap::new(),
             machines: BTreeMap::new(),
         }
+    }
+
+    /// The dry run's training rate is this machine's where it has logged one: a run carried
+    /// from another CPU also holds that CPU's rows, which would skew the median.
+    #[test]
+    fn the_measured_rate_is_this_machines_where_it_has_one() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut e = crate::plan::test_experiment("");
+        e.work = Some(tmp.path().join("work"));
+        let plan = Plan::new(e).unwrap();
+        let dt = |seed| {
+            plan.runs
+                .iter()
+                .find(|r| r.method == "DT-3" && r.seed == seed)
+                .unwrap()
+        };
+        let row = |step, samples_per_s, machine: Option<&str>| MetricsRow {
+            step,
+            train_loss: 1.0,
+            val_loss: None,
+            lr: 1e-4,
+            grad_norm: 1.0,
+            samples_per_s,
+            data_wait: 0.0,
+            machine: machine.map(str::to_string),
+        };
+        let write = |run: &RunPlan, rows: &[MetricsRow]| {
+            std::fs::create_dir_all(&run.dir).unwrap();
+            let lines: Vec<String> = rows
+                .iter()
+                .map(|r| serde_json::to_string(r).unwrap())
+                .collect();
+            std::fs::write(
+                run.dir.join(dtpipe_core::run::METRICS_FILE),
+                lines.join("\n"),
+            )
+            .unwrap();
+        };
+        assert_eq!(measured_rate(&plan, dt(0)).unwrap(), None);
+        let other = Some("another CPU, 64 CPUs");
+        write(
+            dt(0),
+            &[
+                row(10, 900.0, other),
+                row(20, 800.0, other),
+                row(30, 700.0, None),
+            ],
+        );
+        assert_eq!(
+            measured_rate(&plan, dt(1)).unwrap(),
+            Some((800.0, "measured on other machines")),
+            "the other seed's rows count for a run of the same preset and K"
+        );
+        let here = Some(crate::machine::this_machine());
+        write(dt(1), &[row(10, 300.0, here), row(20, 320.0, here)]);
+        assert_eq!(
+            measured_rate(&plan, dt(0)).unwrap(),
+            Some((320.0, "measured here"))
+        );
+        // BC (K = 1) has measured nothing.
+        let bc = plan.runs.iter().find(|r| r.method == "BC").unwrap();
+        assert_eq!(measured_rate(&plan, bc).unwrap(), None);
     }
 
     #[test]
