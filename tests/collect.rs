@@ -148,7 +148,7 @@ fn ph_lift_collects_reads_preprocesses_and_replays() {
         "1,3",
     ]);
     assert!(stdout.contains("3 episodes (3 successful)"), "{stdout}");
-    // K = 1 batches (what bc-action and rcbc train on) carry the previous action under the
+    // K = 1 batches (what bc-action and DT-1 train on) carry the previous action under the
     // default `episode` rule, and never under `window`.
     assert!(prev_action_nonzero_share(&ds) > 0.9);
     let ds_window = dir.path().join("ds-window");

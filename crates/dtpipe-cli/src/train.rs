@@ -29,6 +29,7 @@ pub struct Args {
     #[arg(long)]
     config: Option<PathBuf>,
     /// dt, or a baseline: bc (K=1, no RTG, no previous action), bc-action, filtered-bc, rcbc
+    /// (K=1, RTG, no previous action)
     /// [default: dt].
     #[arg(long, value_enum)]
     method: Option<MethodArg>,

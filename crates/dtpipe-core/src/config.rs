@@ -97,7 +97,8 @@ pub enum Method {
     BcAction,
     /// BC on the top fraction of training episodes by return.
     FilteredBc,
-    /// Return-conditioned BC: K = 1 with RTG (and previous action).
+    /// Return-conditioned BC: K = 1, obs and RTG, the previous action hidden (with it, K = 1
+    /// is DT-1).
     Rcbc,
 }
 
@@ -133,11 +134,22 @@ impl Method {
     }
 
     pub fn sees_prev_action(self) -> bool {
-        !matches!(self, Method::Bc | Method::FilteredBc)
+        matches!(self, Method::Dt | Method::BcAction)
     }
 
     pub fn sees_rtg(self) -> bool {
         matches!(self, Method::Dt | Method::Rcbc)
+    }
+
+    /// Raised when a method's definition changes what its runs learn; above 0 it goes into
+    /// the key of every run of the method (`dtpipe experiment`), so that a run trained under
+    /// the old definition is never taken for one of the new. Revision 1 of `rcbc` hides the
+    /// previous action (revision 0 saw it, and so was DT-1 under another name).
+    pub fn revision(self) -> u32 {
+        match self {
+            Method::Rcbc => 1,
+            _ => 0,
+        }
     }
 
     /// The head each method uses unless told otherwise (the paper's BC is Gaussian).
@@ -495,6 +507,27 @@ pub fn oversample_text(oversample: &BTreeMap<String, u32>) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Each baseline must be a different policy from DT-1 (K = 1, obs ‖ previous action ‖ RTG,
+    /// GMM head, every episode) and from every other baseline, or a grid's two rows would
+    /// train the same model under two names.
+    #[test]
+    fn no_two_methods_train_the_same_policy_at_k_1() {
+        let what = |m: Method| {
+            (
+                m.sees_prev_action(),
+                m.sees_rtg(),
+                m.default_head(),
+                m == Method::FilteredBc,
+            )
+        };
+        for (i, a) in Method::ALL.into_iter().enumerate() {
+            for b in Method::ALL.into_iter().skip(i + 1) {
+                assert_ne!(what(a), what(b), "{a:?} and {b:?} at K = 1");
+            }
+        }
+        assert!(Method::Rcbc.sees_rtg() && !Method::Rcbc.sees_prev_action());
+    }
 
     #[test]
     fn oversample_text_round_trips_and_bad_text_is_refused() {

@@ -5,6 +5,7 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
+use dtpipe_core::Method;
 use dtpipe_runtime::ActionSelection;
 use serde_json::{Value, json};
 use sha2::{Digest, Sha256};
@@ -289,7 +290,13 @@ impl Plan {
                 if !cosine {
                     identity.remove("steps");
                 }
-                let identity = toml_to_json(&identity);
+                let mut identity = toml_to_json(&identity);
+                let method = flags.get("method").and_then(|v| v.as_str());
+                let revision = method.and_then(Method::parse).map_or(0, Method::revision);
+                if revision > 0 {
+                    // A run of the method's earlier definition keeps its old key.
+                    identity["method_revision"] = json!(revision);
+                }
                 let keep_every = experiment.curve.every;
                 let key = run_key(&datasets[at].identity, &identity, seed, keep_every);
                 let name = format!("{}-s{seed}-{key}", slug(&m.name));
@@ -697,6 +704,31 @@ mod tests {
             base.report_path(run, 20, &base.curve_settings()),
             base.report_path(run, 20, &base.final_settings())
         );
+    }
+
+    /// A method whose definition changed (rcbc, revision 1) gets runs of other keys than its
+    /// earlier runs had; every other method's keys stay as they were.
+    #[test]
+    fn a_revised_method_changes_its_runs_keys_only() {
+        let base = Plan::new(test_experiment("")).unwrap();
+        assert!(
+            base.runs
+                .iter()
+                .all(|r| r.identity.get("method_revision").is_none())
+        );
+        let mut e = test_experiment("");
+        let row: crate::spec::MethodSpec =
+            toml::from_str("name = \"RCBC\"\nmethod = \"rcbc\"").unwrap();
+        e.method.push(row);
+        let grown = Plan::new(e).unwrap();
+        let rcbc = grown.runs.iter().find(|r| r.method == "RCBC").unwrap();
+        assert_eq!(rcbc.identity["method_revision"], 1);
+        let mut unrevised = rcbc.identity.clone();
+        unrevised.as_object_mut().unwrap().remove("method_revision");
+        let dataset = &grown.datasets[rcbc.dataset].identity;
+        let old_key = run_key(dataset, &unrevised, rcbc.seed, grown.experiment.curve.every);
+        assert_ne!(rcbc.key, old_key);
+        assert_eq!(grown.runs[0].key, base.runs[0].key);
     }
 
     #[test]

@@ -474,7 +474,7 @@ fn oversampled_sources_repeat_in_every_epoch() {
     assert!(e.contains("`mg`") && e.contains("mh, ph"), "{e}");
 }
 
-/// bc-action and rcbc (K = 1) are meant to see the previous action: under the `episode` rule
+/// bc-action and DT-1 (K = 1) are meant to see the previous action: under the `episode` rule
 /// every step but an episode's first carries it; under `window` none does.
 #[test]
 fn k1_batches_carry_the_previous_action_only_under_the_episode_rule() {
